@@ -1,0 +1,165 @@
+"""The ``recon`` command line: argument parsing, progress display, error -> exit code; nothing else."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from recon.errors import ReconError
+
+console = Console()
+err_console = Console(stderr=True)
+logger = logging.getLogger(__name__)
+
+Command = Callable[[argparse.Namespace], int]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if not hasattr(args, "func"):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except ReconError as exc:
+        err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        err_console.print("interrupted")
+        return 130
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="recon", description="Offline RGB-D reconstruction (UnsupervisedR&R).")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(metavar="COMMAND")
+
+    p = sub.add_parser("info", help="describe a sequence: format, frames, intrinsics, depth, ground truth")
+    p.add_argument("path", type=Path)
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    _add_input_options(p)
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("eval", help="ATE / RPE of an estimated trajectory against ground truth")
+    p.add_argument("gt", type=Path, help="ground-truth trajectory (.tum/.txt, .kitti, .log)")
+    p.add_argument("est", type=Path, help="estimated trajectory")
+    p.add_argument("--max-dt", type=float, default=0.02, help="timestamp association tolerance, s")
+    p.add_argument("--no-align", action="store_true", help="compare without SE(3) alignment")
+    p.add_argument("--delta", type=float, default=1.0, help="RPE step")
+    p.add_argument("--delta-unit", choices=("frames", "seconds"), default="frames")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("demo", help="make a synthetic sequence and run the main job on it")
+    p.add_argument("--out", type=Path, default=None, help="folder for the sequence and results (default: a temp dir)")
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--method", default=None, help="pairwise method (default: the shipped learned model)")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("config", help="configuration tools")
+    csub = p.add_subparsers(metavar="ACTION")
+    d = csub.add_parser("dump", help="print the resolved configuration (the defaults when no options)")
+    _add_config_options(d)
+    d.set_defaults(func=_cmd_config_dump)
+    return parser
+
+
+def _add_config_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, action="append", default=[], help="YAML override file (repeatable)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="e.g. train.steps=0")
+
+
+def _add_input_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy or a preset (tum-fr1, icl-nuim, ...)")
+    p.add_argument("--depth-scale", type=float, default=None, help="raw depth units per metre")
+
+
+def _input_options(args: argparse.Namespace) -> dict[str, Any]:
+    options: dict[str, Any] = {}
+    if getattr(args, "intrinsics", None):
+        options["intrinsics"] = args.intrinsics
+    if getattr(args, "depth_scale", None):
+        options["depth_scale"] = args.depth_scale
+    return options
+
+
+def _print_json(data: Any) -> None:
+    sys.stdout.write(json.dumps(data, indent=2) + "\n")
+
+
+def _print_table(title: str, rows: list[tuple[str, Any]]) -> None:
+    table = Table(title=title, show_header=False)
+    table.add_column("key", style="bold")
+    table.add_column("value")
+    for key, value in rows:
+        table.add_row(key, f"{value:.4f}" if isinstance(value, float) else str(value))
+    console.print(table)
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from recon.io import open_sequence
+    from recon.describe import describe_sequence
+
+    info = describe_sequence(open_sequence(args.path, **_input_options(args)))
+    if args.json:
+        _print_json(info)
+    else:
+        _print_table(str(args.path), list(info.items()))
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from recon.evaluate import ate, rpe
+    from recon.io.trajectory import read_trajectory
+
+    gt, est = read_trajectory(args.gt), read_trajectory(args.est)
+    a = ate(gt, est, max_dt=args.max_dt, align=not args.no_align)
+    r = rpe(gt, est, delta=args.delta, unit=args.delta_unit, max_dt=args.max_dt)
+    result = {
+        "matched": a.matched,
+        "ate_rmse_m": a.rmse,
+        "ate_mean_m": a.mean,
+        "ate_median_m": a.median,
+        "ate_max_m": a.max,
+        "rpe_trans_rmse_m": r.trans_rmse,
+        "rpe_trans_median_m": r.trans_median,
+        "rpe_rot_rmse_deg": r.rot_rmse,
+        "rpe_rot_median_deg": r.rot_median,
+        "rpe_pairs": r.count,
+    }
+    if args.json:
+        _print_json(result)
+    else:
+        _print_table(f"{args.est} vs {args.gt}", list(result.items()))
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from recon.demo import run_demo
+
+    result = run_demo(args.out, n_frames=args.frames, method=args.method)
+    console.print(f"sequence: {result.sequence_dir}")
+    console.print(f"trajectory: {result.trajectory_path}")
+    console.print(f"ATE RMSE: {result.ate_rmse_m * 100:.2f} cm over {result.frames} frames ({result.method})")
+    return 0
+
+
+def _cmd_config_dump(args: argparse.Namespace) -> int:
+    from recon.config import load_config, to_yaml
+
+    sys.stdout.write(to_yaml(load_config(args.config, args.overrides)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
