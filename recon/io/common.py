@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import re
-import tempfile
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +22,7 @@ import cv2
 import numpy as np
 
 from recon.errors import ConfigError, InputError
+from recon.io.atomic import atomic_write_bytes
 from recon.io.images import read_color, read_depth
 from recon.types import Intrinsics, Trajectory
 
@@ -32,7 +31,7 @@ logger = logging.getLogger(__name__)
 COLOR_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 DEPTH_SUFFIXES = (".png", ".tif", ".tiff", ".pgm")
 
-INTRINSICS_HINT = "pass --set input.intrinsics=fx,fy,cx,cy (or a preset: {presets})"
+INTRINSICS_HINT = "pass --intrinsics fx,fy,cx,cy or --set input.intrinsics=fx,fy,cx,cy (or a preset: {presets})"
 
 _TUM_FR1_DISTORTION = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
 _TUM_FR2_DISTORTION = (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)
@@ -415,24 +414,6 @@ def read_pose_file(path: Path) -> np.ndarray | None:
 
 
 # ------------------------------------------------------------------------------------------------ writing
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as stream:
-            stream.write(data)
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write UTF-8 ``text`` to ``path`` atomically (temporary name, then ``os.replace``)."""
-    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def atomic_write_png(path: Path, image: np.ndarray) -> None:

@@ -34,12 +34,12 @@ import numpy as np
 
 from recon.errors import ConfigError, InputError
 from recon.geometry import interpolate_poses, matrix_to_quaternion, quaternion_to_matrix
+from recon.io.atomic import atomic_write_text
 from recon.io.common import (
     COMMON_OPTIONS,
     PRESETS,
     FrameLoader,
     atomic_write_png,
-    atomic_write_text,
     check_monotonic,
     check_options,
     probe_first_frame,
