@@ -11,7 +11,8 @@ import recon.io.common as common
 from recon.errors import ConfigError, InputError
 from recon.geometry import make_pose, so3_exp
 from recon.io import FORMATS, detect_format, open_sequence
-from recon.io.common import PRESETS, atomic_write_text, natural_sorted, parse_intrinsics
+from recon.io.atomic import atomic_write_text
+from recon.io.common import PRESETS, natural_sorted, parse_intrinsics
 from recon.io.tum import associate, write_sequence
 from recon.types import Intrinsics, Sequence
 
