@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.progress import MofNCompleteColumn, Progress
 from rich.table import Table
 
 from recon.errors import ReconError
@@ -25,7 +27,9 @@ Command = Callable[[argparse.Namespace], int]
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     if not hasattr(args, "func"):
         parser.print_help()
         return 1
@@ -76,7 +80,9 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def _add_config_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, action="append", default=[], help="YAML override file (repeatable)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="e.g. train.steps=0")
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="e.g. train.steps=0"
+    )
 
 
 def _add_input_options(p: argparse.ArgumentParser) -> None:
@@ -106,9 +112,22 @@ def _print_table(title: str, rows: list[tuple[str, Any]]) -> None:
     console.print(table)
 
 
+@contextlib.contextmanager
+def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
+    """A rich progress bar; yields the ``progress(done, total)`` callback the stages accept."""
+    columns = (*Progress.get_default_columns(), MofNCompleteColumn())
+    with Progress(*columns, console=err_console, transient=True) as bar:
+        task = bar.add_task(label, total=None)
+
+        def update(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        yield update
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
-    from recon.io import open_sequence
     from recon.describe import describe_sequence
+    from recon.io import open_sequence
 
     info = describe_sequence(open_sequence(args.path, **_input_options(args)))
     if args.json:
@@ -123,8 +142,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from recon.io.trajectory import read_trajectory
 
     gt, est = read_trajectory(args.gt), read_trajectory(args.est)
-    a = ate(gt, est, max_dt=args.max_dt, align=not args.no_align)
-    r = rpe(gt, est, delta=args.delta, unit=args.delta_unit, max_dt=args.max_dt)
+    try:
+        a = ate(gt, est, max_dt=args.max_dt, align=not args.no_align)
+        r = rpe(gt, est, delta=args.delta, unit=args.delta_unit, max_dt=args.max_dt)
+    except ValueError as exc:  # no timestamps in common, too few poses
+        raise ReconError(f"{args.est} vs {args.gt}: {exc}") from None
     result = {
         "matched": a.matched,
         "ate_rmse_m": a.rmse,
@@ -140,14 +162,15 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(result)
     else:
-        _print_table(f"{args.est} vs {args.gt}", list(result.items()))
+        _print_table("ATE / RPE", list(result.items()))
     return 0
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from recon.demo import run_demo
 
-    result = run_demo(args.out, n_frames=args.frames, method=args.method)
+    with _progress("registering") as progress:
+        result = run_demo(args.out, n_frames=args.frames, method=args.method, progress=progress)
     console.print(f"sequence: {result.sequence_dir}")
     console.print(f"trajectory: {result.trajectory_path}")
     console.print(f"ATE RMSE: {result.ate_rmse_m * 100:.2f} cm over {result.frames} frames ({result.method})")
