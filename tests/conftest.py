@@ -12,7 +12,7 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
-    """Path of the shared real data; the test is skipped where it is not present."""
+    """Path of the shared real data. Missing data fails the test: a skip would hide untested parts."""
     if not DATA.is_dir():
-        pytest.skip(f"shared data not found at {DATA}")
+        pytest.fail(f"shared data not found at {DATA} (expected beside the repository)")
     return DATA

@@ -1,0 +1,139 @@
+"""The command line: JSON output, one-line errors with exit code 2, config dump and overrides."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recon.cli import main
+from recon.geometry import make_pose, so3_exp
+from recon.io.trajectory import write_tum
+from recon.types import Trajectory
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.mark.parametrize(
+    ("folder", "options", "expected"),
+    [
+        ("7scenes-redkitchen", [], {"format": "frames", "frames": 1000, "fx": 585.0, "has_ground_truth": True}),
+        (
+            "sun3d-studyroom/fragment-2-rgbd-frames",
+            [],
+            {"format": "frames", "frames": 50, "fx": 570.342205, "has_ground_truth": True},
+        ),
+        ("tum-fr1-desk-9", [], {"format": "tum", "frames": 9, "fx": 517.3, "cy": 255.3, "has_ground_truth": True}),
+        ("open3d-samples", [], {"format": "open3d", "frames": 5, "fx": 525.0, "has_ground_truth": False}),
+        (
+            "icl-livingroom1",
+            ["--intrinsics", "icl-nuim"],
+            {"format": "open3d", "frames": 211, "cx": 319.5, "has_ground_truth": False},
+        ),
+    ],
+)
+def test_info_json_reports_each_shared_set(capsys, shared_data: Path, folder, options, expected) -> None:
+    code, out, _ = run(capsys, "info", str(shared_data / folder), "--json", *options)
+    assert code == 0
+    info = json.loads(out)
+    for key in ("format", "frames", "width", "height", "fx", "fy", "cx", "cy", "has_ground_truth"):
+        assert key in info
+    assert (info["width"], info["height"]) == (640, 480)
+    for key, value in expected.items():
+        assert info[key] == value, key
+    assert 0.5 < info["depth_median_m"] < 4.0
+
+
+def _folder(tmp: Path, name: str, files: tuple[str, ...] = ()) -> Path:
+    (tmp / name).mkdir()
+    for file in files:
+        (tmp / name / file).write_text("x")
+    return tmp / name
+
+
+@pytest.mark.parametrize(
+    ("make_input", "needle"),
+    [
+        (lambda tmp: tmp / "missing", "no such file"),
+        (lambda tmp: _folder(tmp, "empty"), "empty"),
+        (lambda tmp: _folder(tmp, "junk", ("notes.txt",)), "layout"),
+        (lambda tmp: _folder(tmp, "tum", ("rgb.txt", "depth.txt")), "rgb.txt"),
+    ],
+)
+def test_info_bad_input_is_one_line_and_exit_2(capsys, tmp_path: Path, make_input, needle: str) -> None:
+    path = make_input(tmp_path)
+    code, out, err = run(capsys, "info", str(path))
+    assert code == 2
+    assert out == ""
+    assert len(err.strip().splitlines()) == 1
+    assert str(path) in err and needle in err
+    assert "Traceback" not in err
+
+
+def test_info_without_intrinsics_names_the_folder(capsys, shared_data: Path) -> None:
+    code, _, err = run(capsys, "info", str(shared_data / "icl-livingroom1"))
+    assert code == 2
+    assert "icl-livingroom1" in err and "intrinsics" in err
+
+
+def _trajectory(n: int, seed: int) -> Trajectory:
+    rng = np.random.default_rng(seed)
+    poses = [make_pose(so3_exp(rng.normal(0, 0.2, 3)), rng.normal(0, 1, 3)) for _ in range(n)]
+    return Trajectory(np.arange(n) * 0.1, np.stack(poses))
+
+
+def test_eval_json_of_a_shifted_copy(capsys, tmp_path: Path) -> None:
+    gt = _trajectory(20, 0)
+    shifted = gt.poses.copy()
+    shifted[5, :3, 3] += [0.1, 0.0, 0.0]  # one pose 10 cm off: unaligned ATE RMSE = sqrt(0.01 / 20)
+    write_tum(tmp_path / "gt.tum", gt)
+    write_tum(tmp_path / "est.tum", Trajectory(gt.timestamps, shifted))
+    code, out, _ = run(capsys, "eval", str(tmp_path / "gt.tum"), str(tmp_path / "est.tum"), "--no-align", "--json")
+    assert code == 0
+    result = json.loads(out)
+    assert result["matched"] == 20
+    assert result["ate_rmse_m"] == pytest.approx(np.sqrt(0.01 / 20))
+    assert result["ate_max_m"] == pytest.approx(0.1)
+
+
+def test_eval_without_common_timestamps_is_an_error(capsys, tmp_path: Path) -> None:
+    gt = _trajectory(5, 0)
+    write_tum(tmp_path / "gt.tum", gt)
+    write_tum(tmp_path / "est.tum", Trajectory(gt.timestamps + 100.0, gt.poses))
+    code, _, err = run(capsys, "eval", str(tmp_path / "gt.tum"), str(tmp_path / "est.tum"))
+    assert code == 2 and "est.tum" in err
+
+
+def test_eval_bad_trajectory_file_names_it(capsys, tmp_path: Path) -> None:
+    (tmp_path / "gt.tum").write_text("0 1 2 3\n")
+    write_tum(tmp_path / "est.tum", _trajectory(3, 1))
+    code, _, err = run(capsys, "eval", str(tmp_path / "gt.tum"), str(tmp_path / "est.tum"))
+    assert code == 2 and "gt.tum" in err
+
+
+def test_config_dump_defaults_and_overrides(capsys, tmp_path: Path) -> None:
+    code, out, _ = run(capsys, "config", "dump")
+    assert code == 0 and "input:" in out and "depth_max: 0.0" in out
+    override = tmp_path / "o.yaml"
+    override.write_text("input:\n  depth_max: 3.5\n")
+    code, out, _ = run(capsys, "config", "dump", "--config", str(override), "--set", "input.step=2")
+    assert code == 0 and "depth_max: 3.5" in out and "step: 2" in out
+
+
+@pytest.mark.parametrize("argv", [["--set", "input.nonsense=1"], ["--set", "input.step=abc"], ["--set", "nokey"]])
+def test_config_dump_rejects_bad_overrides(capsys, argv: list[str]) -> None:
+    code, _, err = run(capsys, "config", "dump", *argv)
+    assert code == 2 and argv[1].split("=")[0] in err
+
+
+def test_config_file_with_unknown_key_names_the_file(capsys, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("input:\n  depht_max: 3\n")
+    code, _, err = run(capsys, "config", "dump", "--config", str(bad))
+    assert code == 2 and "bad.yaml" in err and "depht_max" in err
