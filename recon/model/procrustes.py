@@ -1,0 +1,126 @@
+"""Weighted Procrustes (weighted Kabsch) in float64, randomized over correspondence subsets.
+
+Conventions: ``x_a`` (..., K, 3) and ``x_b`` (..., K, 3) are corresponding points in cameras a and b,
+metres; the returned ``T_a_b`` (..., 4, 4) float64 maps points of b into a: x_a ~ R x_b + t.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+_EPS = 1e-12
+
+
+def weighted_procrustes(x_a: torch.Tensor, x_b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """Rigid ``T_a_b`` minimising sum_i w_i |x_a_i - (R x_b_i + t)|^2, differentiable.
+
+    x_a, x_b: (..., K, 3); w: (..., K) >= 0. Computed in float64 (the 3x3 SVD's gradient is
+    ill-conditioned in float32). Reflection-safe: when the best orthogonal fit is a reflection,
+    the last singular direction is flipped so that det(R) = +1.
+
+    Deviation from the original code, which applies the weights to both point sets (weights
+    squared): this is the paper's Eq. 3 as written, each residual weighted once.
+    """
+    x_a, x_b, w = x_a.double(), x_b.double(), w.double()
+    w_sum = w.sum(-1, keepdim=True).clamp_min(_EPS)
+    wn = (w / w_sum).unsqueeze(-1)  # (..., K, 1)
+    mu_a = (wn * x_a).sum(-2, keepdim=True)
+    mu_b = (wn * x_b).sum(-2, keepdim=True)
+    cov = ((x_b - mu_b) * wn).transpose(-1, -2) @ (x_a - mu_a)  # (..., 3, 3) = sum w (b)(a)^T
+    U, _, Vh = torch.linalg.svd(cov)
+    V = Vh.transpose(-1, -2)
+    d = torch.sign(torch.det(V @ U.transpose(-1, -2)))
+    d = torch.where(d == 0, torch.ones_like(d), d)
+    D = torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1))
+    R = V @ D @ U.transpose(-1, -2)
+    t = mu_a.squeeze(-2) - (R @ mu_b.transpose(-1, -2)).squeeze(-1)
+    return make_transform(R, t)
+
+
+def make_transform(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 4) from R (..., 3, 3) and t (..., 3), keeping autograd."""
+    top = torch.cat([R, t.unsqueeze(-1)], -1)
+    bottom = torch.zeros_like(top[..., :1, :])
+    bottom[..., 0, 3] = 1.0
+    return torch.cat([top, bottom], -2)
+
+
+def transform(T: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Apply T (..., 4, 4) to points x (..., K, 3)."""
+    return x @ T[..., :3, :3].transpose(-1, -2) + T[..., None, :3, 3]
+
+
+def weighted_residual(T_a_b: torch.Tensor, x_a: torch.Tensor, x_b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """The paper's Eq. 4, |M|^-1 sum_i w_i |x_a_i - T x_b_i|^2 (m^2): T (..., 4, 4), x (..., K, 3), w (..., K)."""
+    r2 = (x_a.to(T_a_b.dtype) - transform(T_a_b, x_b.to(T_a_b.dtype))).square().sum(-1)
+    return (w.to(T_a_b.dtype) * r2).mean(-1)
+
+
+def randomized_procrustes(
+    x_a: torch.Tensor,
+    x_b: torch.Tensor,
+    w: torch.Tensor,
+    subsets: int = 10,
+    subset_size: int = 80,
+    randomized: bool = True,
+    generator: torch.Generator | None = None,
+    selection: str = "distance",
+) -> torch.Tensor:
+    """``T_a_b`` (B, 4, 4) float64 by the paper's randomized optimisation.
+
+    x_a, x_b: (B, K, 3) metres; w: (B, K). Fits ``subsets`` random subsets of ``subset_size``
+    correspondences each (in parallel) and keeps, per batch element, the fit with the lowest
+    weighted residual over all K (not an inlier count: no threshold). ``randomized`` False is the
+    paper's ablation: one fit on all K. The choice is not differentiable; the kept fit is.
+
+    ``selection``: ``squared`` scores a candidate by the paper's Eq. 4 (weighted squared residual);
+    ``distance`` by the weighted mean residual distance (no square). Deviation, measured: with the
+    squared score the winner is always the candidate nearest the plain least-squares fit (which
+    minimises that very score), so planted 40% outliers with similar weights pull it off; the
+    distance score keeps the no-threshold spirit and picks the outlier-free subset.
+    """
+    if not randomized or subset_size >= x_a.shape[1]:
+        return weighted_procrustes(x_a, x_b, w)
+    B, K, _ = x_a.shape
+    idx = torch.rand(B, subsets, K, generator=generator, device="cpu").argsort(-1)[..., :subset_size].to(x_a.device)
+    sa = torch.gather(x_a.unsqueeze(1).expand(-1, subsets, -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
+    sb = torch.gather(x_b.unsqueeze(1).expand(-1, subsets, -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
+    sw = torch.gather(w.unsqueeze(1).expand(-1, subsets, -1), 2, idx)
+    candidates = weighted_procrustes(sa, sb, sw)  # (B, t, 4, 4)
+    with torch.no_grad():
+        if selection == "squared":
+            err = weighted_residual(candidates, x_a.unsqueeze(1), x_b.unsqueeze(1), w.unsqueeze(1))  # (B, t)
+        elif selection == "distance":
+            r = (x_a.unsqueeze(1).double() - transform(candidates, x_b.unsqueeze(1).double())).norm(dim=-1)
+            err = (w.unsqueeze(1).double() * r).mean(-1)
+        else:
+            raise ValueError(f"unknown subset selection {selection!r} (squared or distance)")
+        # A subset whose weights are all zero fits nothing: never pick it.
+        err = torch.where(sw.sum(-1) > 0, err, torch.full_like(err, float("inf")))
+        best = err.argmin(1)
+    return candidates[torch.arange(B, device=x_a.device), best]
+
+
+def weighted_information(
+    x_a: np.ndarray, x_b: np.ndarray, w: np.ndarray, T_a_b: np.ndarray, min_sigma: float = 0.002
+) -> tuple[np.ndarray, float]:
+    """(6, 6) information of ``T_a_b``, ordered (rotation, translation), and the residual sigma (m).
+
+    For a left perturbation exp(xi) T_a_b the residual x_a - T x_b of correspondence i has Jacobian
+    J_i = [[q_i]x, -I] with q_i = T x_b_i (camera a); information = sum_i w_i J_i^T J_i / sigma^2,
+    sigma^2 the weighted per-axis mean squared residual, floored at ``min_sigma`` so that a few exact
+    fits do not claim certainty. x_a, x_b: (K, 3), w: (K,).
+    """
+    q = x_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+    r2 = np.sum((x_a - q) ** 2, axis=1)
+    w_sum = float(np.sum(w))
+    if w_sum <= 0:
+        return np.zeros((6, 6)), float("inf")
+    sigma = max(float(np.sqrt(np.sum(w * r2) / (3.0 * w_sum))), min_sigma)
+    qx = np.zeros((len(q), 3, 3))
+    qx[:, 0, 1], qx[:, 0, 2], qx[:, 1, 2] = -q[:, 2], q[:, 1], -q[:, 0]
+    qx[:, 1, 0], qx[:, 2, 0], qx[:, 2, 1] = q[:, 2], -q[:, 1], q[:, 0]
+    J = np.concatenate([qx, -np.broadcast_to(np.eye(3), qx.shape)], axis=2)  # (K, 3, 6)
+    info = np.einsum("k,kij,kil->jl", w, J, J)
+    return info / sigma**2, sigma

@@ -1,0 +1,175 @@
+"""The learned pairwise method ("learned"): the trained UnsupervisedR&R model behind ``PairwiseMethod``.
+
+    method = LearnedRegistration()                     # recon/weights/default.pt
+    method = LearnedRegistration("runs/train/model.pt")
+    method = LearnedRegistration.from_random_init(0)   # the untrained baseline
+    result = method.register(frame_a, frame_b)         # T_a_b: points of b into a
+
+Frames are resized to the model's input size (intrinsics scaled to match); the returned
+correspondences are in metres in each camera's own frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from recon.config import ModelConfig
+from recon.errors import CheckpointError
+from recon.io.checkpoint import load_checkpoint
+from recon.model import MODEL_VERSION, RegistrationModel, model_from_checkpoint
+from recon.model.inputs import resize_frame, to_batch
+from recon.model.procrustes import transform, weighted_information
+from recon.pairwise.base import PairwiseMethodBase, register_method
+from recon.types import Frame, PairResult
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "default.pt"
+
+
+class LearnedRegistration(PairwiseMethodBase):
+    """Pairwise registration with the learned model, in eval mode (BatchNorm uses its running statistics).
+
+    checkpoint: a ``model.pt``/``checkpoint.pt`` written by ``recon.train``; None = the shipped
+    ``recon/weights/default.pt`` (CheckpointError when it is missing). options: ModelConfig fields
+    that do not change the architecture, e.g. ``matching_test="full"``, ``subsets_test=200``.
+    batch_size: pairs per forward pass in ``register_many``; 1 on CPU (batches of 4 measured 1.35x slower
+    per pair here: the larger similarity blocks fall out of cache), more on a GPU.
+    """
+
+    name = "learned"
+
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        device: str = "cpu",
+        batch_size: int = 1,
+        num_threads: int = 0,
+        **options: Any,
+    ) -> None:
+        path = Path(checkpoint) if checkpoint is not None else DEFAULT_WEIGHTS
+        if checkpoint is None and not path.is_file():
+            raise CheckpointError(
+                f"{path}: no shipped weights yet; train a model (recon train SEQ... --out DIR) and pass "
+                "its model.pt, or use LearnedRegistration.from_random_init() for the untrained baseline"
+            )
+        model = model_from_checkpoint(load_checkpoint(path, MODEL_VERSION), options)
+        self._setup(model, device, batch_size, num_threads)
+        self.checkpoint = str(path)
+
+    @classmethod
+    def from_random_init(
+        cls, seed: int = 0, config: ModelConfig | None = None, device: str = "cpu", batch_size: int = 1, **options: Any
+    ) -> LearnedRegistration:
+        """The untrained network (random weights from ``seed``): the paper's and our baseline."""
+        cfg = config if config is not None else ModelConfig()
+        cfg = ModelConfig(**{**cfg.__dict__, **options})
+        torch.manual_seed(seed)
+        self = cls.__new__(cls)
+        self._setup(RegistrationModel(cfg), device, batch_size, 0)
+        self.checkpoint = f"random-init:{seed}"
+        return self
+
+    def _setup(self, model: RegistrationModel, device: str, batch_size: int, num_threads: int) -> None:
+        if num_threads > 0:
+            torch.set_num_threads(num_threads)
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.config = model.config
+        self.batch_size = max(1, batch_size)
+
+    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+        return self.register_many([(frame_a, frame_b)])[0]
+
+    def register_many(self, pairs: list[tuple[Frame, Frame]]) -> list[PairResult]:
+        """Register each (frame_a, frame_b), ``batch_size`` pairs per forward pass; never raises per pair."""
+        results: list[PairResult | None] = [None] * len(pairs)
+        ready: list[tuple[int, tuple, tuple]] = []
+        for n, (a, b) in enumerate(pairs):
+            start = time.perf_counter()
+            try:
+                pa, pb = self._prepare(a), self._prepare(b)
+            except ValueError as exc:
+                results[n] = PairResult.failed(f"bad input: {exc}", time.perf_counter() - start)
+                continue
+            few = [name for name, p in (("a", pa), ("b", pb)) if int((p[1] > 0).sum()) < self.config.min_valid_points]
+            if few:
+                results[n] = PairResult.failed(
+                    f"too few valid depth pixels in frame {' and '.join(few)} "
+                    f"(< {self.config.min_valid_points} at {self.config.image_width}x{self.config.image_height})",
+                    time.perf_counter() - start,
+                )
+                continue
+            ready.append((n, pa, pb))
+        for chunk_start in range(0, len(ready), self.batch_size):
+            chunk = ready[chunk_start : chunk_start + self.batch_size]
+            start = time.perf_counter()
+            outs = self._run([c[1] for c in chunk], [c[2] for c in chunk])
+            seconds = (time.perf_counter() - start) / len(chunk)
+            for (n, _, _), res in zip(chunk, outs, strict=True):
+                res.seconds = seconds
+                results[n] = res
+        return [r if r is not None else PairResult.failed("not registered") for r in results]
+
+    def _prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        color, depth = np.asarray(frame.color), np.asarray(frame.depth, dtype=np.float32)
+        if color.ndim != 3 or color.shape[2] != 3 or depth.ndim != 2:
+            raise ValueError(f"expected (H, W, 3) colour and (H, W) depth, got {color.shape} and {depth.shape}")
+        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+        return resize_frame(color, depth, frame.intrinsics, self.config.image_height, self.config.image_width)
+
+    @torch.no_grad()
+    def _run(self, prep_a: list[tuple], prep_b: list[tuple]) -> list[PairResult]:
+        batch = to_batch(*zip(*prep_a, strict=True), device=self.device) + to_batch(
+            *zip(*prep_b, strict=True), device=self.device
+        )
+        # A fixed seed per call: the same pair always gets the same random subsets, hence the same pose.
+        generator = torch.Generator().manual_seed(self.config.seed)
+        out = self.model(*batch, stage="test", generator=generator)
+        return [self._result(out, i) for i in range(len(prep_a))]
+
+    def _result(self, out: Any, i: int) -> PairResult:
+        c = self.config
+        T = out.T_a_b[i].cpu().numpy().astype(np.float64)
+        w = out.corr.weight[i].float().cpu().numpy().astype(np.float64)
+        pa = out.points_a[i].float().cpu().numpy().astype(np.float64)
+        pb = out.points_b[i].float().cpu().numpy().astype(np.float64)
+        keep = w > 0
+        if int(keep.sum()) < c.min_correspondences:
+            return PairResult.failed(f"too few correspondences ({int(keep.sum())} < {c.min_correspondences})")
+        if not np.all(np.isfinite(T)):
+            return PairResult.failed("alignment did not converge (non-finite pose)")
+        pa, pb, w = pa[keep], pb[keep], w[keep]
+        residual = np.linalg.norm(pa - transform(torch.from_numpy(T), torch.from_numpy(pb)).numpy(), axis=1)
+        confidence = float(np.sum(w * (residual < c.inlier_threshold)) / np.sum(w))
+        information, _ = weighted_information(pa, pb, w, T)
+        return PairResult(
+            T_a_b=T,
+            success=True,
+            confidence=confidence,
+            information=information,
+            points_a=pa,
+            points_b=pb,
+            weights=w,
+        )
+
+
+def make_learned(**options: Any) -> LearnedRegistration:
+    """Factory of the "learned" method: ``checkpoint=PATH`` (default: shipped weights), or
+    ``random_init=True`` (with ``seed``) for the untrained baseline; other options as LearnedRegistration."""
+    if options.pop("random_init", False):
+        return LearnedRegistration.from_random_init(**options)
+    return LearnedRegistration(**options)
+
+
+register_method("learned", make_learned)
+
+
+LearnedMethod = make_learned
+"""The name ``recon.pairwise`` registers lazily ("recon.pairwise.learned:LearnedMethod")."""

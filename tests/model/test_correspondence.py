@@ -1,0 +1,54 @@
+"""Correspondences: every matching mode finds a known pixel shift; invalid pixels are never matched."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from recon.model.correspondence import find_correspondences
+
+
+def _smooth_features(h: int, w: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(1, 16, h // 4, w // 4, generator=g)
+    x = torch.nn.functional.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
+    x = x + 0.3 * torch.randn(1, 16, h, w, generator=g)  # keep single pixels distinct
+    return torch.nn.functional.normalize(x, dim=1)
+
+
+@pytest.mark.parametrize("mode", ["full", "coarse_to_fine", "random_grid"])
+def test_matches_a_shifted_image(mode: str) -> None:
+    # random_grid matches a stride-2 subgrid to the same subgrid: only even shifts are on it.
+    h, w, shift = 32, 48, 2 if mode == "random_grid" else 3
+    fa = _smooth_features(h, w)
+    fb = torch.roll(fa, shifts=shift, dims=3)  # pixel (r, c) of a is pixel (r, c + 3) of b
+    valid = torch.ones(1, h, w, dtype=torch.bool)
+    valid[:, :, :shift] = False  # wrapped-around columns have no true match
+    valid_a = torch.ones(1, h, w, dtype=torch.bool)
+    valid_a[:, :, -shift:] = False
+    corr = find_correspondences(
+        fa, valid_a, fb, valid, k=100, mode=mode, coarse_factor=4, generator=torch.Generator().manual_seed(0)
+    )
+    expected_b = corr.idx_a + shift
+    correct = (corr.idx_b == expected_b).float().mean()
+    assert correct > 0.95
+    assert (corr.weight >= 0).all() and (corr.weight <= 1).all()
+    assert valid.flatten()[corr.idx_b[corr.weight > 0]].all()
+    assert valid_a.flatten()[corr.idx_a[corr.weight > 0]].all()
+
+
+def test_weights_are_differentiable() -> None:
+    fa = _smooth_features(16, 16).requires_grad_(True)
+    fb = torch.roll(fa.detach(), 1, dims=2)
+    valid = torch.ones(1, 16, 16, dtype=torch.bool)
+    corr = find_correspondences(fa, valid, fb, valid, k=40, mode="coarse_to_fine", coarse_factor=2)
+    corr.weight.sum().backward()
+    assert fa.grad is not None and torch.isfinite(fa.grad).all() and fa.grad.abs().sum() > 0
+
+
+def test_too_few_valid_points_gives_zero_weights() -> None:
+    fa = _smooth_features(16, 16)
+    valid = torch.zeros(1, 16, 16, dtype=torch.bool)
+    valid[0, 0, :5] = True
+    corr = find_correspondences(fa, valid, fa, valid, k=40, mode="full")
+    assert int((corr.weight > 0).sum()) <= 10

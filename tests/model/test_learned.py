@@ -1,0 +1,100 @@
+"""The inference wrapper: failure results on bad pairs, checkpoint errors, a sane result on a real pair."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from recon.config import ModelConfig
+from recon.errors import CheckpointError
+from recon.io.checkpoint import load_checkpoint, save_checkpoint
+from recon.model import MODEL_VERSION, RegistrationModel
+from recon.pairwise import learned
+from recon.pairwise.learned import LearnedRegistration
+from recon.synthetic import SyntheticConfig, render_sequence
+from recon.types import Frame
+
+SMALL = ModelConfig(image_height=48, image_width=64, min_valid_points=200)
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[Frame]:
+    seq = render_sequence(SyntheticConfig(n_frames=12, width=128, height=96)).to_sequence()
+    return [seq[0], seq[6]]
+
+
+def _save(path: Path, model: RegistrationModel, **extra: object) -> Path:
+    payload = {
+        "model_version": MODEL_VERSION,
+        "model_config": model.config.__dict__.copy(),
+        "step": 0,
+        "model": model.state_dict(),
+    }
+    payload.update(extra)
+    return save_checkpoint(path, payload)
+
+
+def test_registers_a_pair(frames: list[Frame]) -> None:
+    method = LearnedRegistration.from_random_init(0, SMALL)
+    result = method.register(frames[0], frames[1])
+    assert result.success, result.reason
+    assert np.all(np.isfinite(result.T_a_b)) and 0.0 <= result.confidence <= 1.0
+    assert result.information.shape == (6, 6) and np.allclose(result.information, result.information.T)
+    assert len(result.points_a) == len(result.weights) > 20
+    # register_many gives the same answer (fixed subset seed per call).
+    again = method.register_many([(frames[0], frames[1])])[0]
+    assert np.allclose(again.T_a_b, result.T_a_b)
+
+
+def test_too_few_valid_points_fails_cleanly(frames: list[Frame]) -> None:
+    method = LearnedRegistration.from_random_init(0, SMALL)
+    empty = Frame(1, 0.0, frames[1].color, np.zeros_like(frames[1].depth), frames[1].intrinsics)
+    nan = Frame(2, 0.0, frames[1].color, np.full_like(frames[1].depth, np.nan), frames[1].intrinsics)
+    for bad in (empty, nan):
+        result = method.register(frames[0], bad)
+        assert not result.success and "too few valid depth" in result.reason
+        assert np.array_equal(result.T_a_b, np.eye(4))
+
+
+def test_checkpoint_round_trip(tmp_path: Path, frames: list[Frame]) -> None:
+    torch.manual_seed(3)
+    model = RegistrationModel(SMALL)
+    path = _save(tmp_path / "m.pt", model)
+    loaded = LearnedRegistration(path)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, loaded.model.state_dict()[k])
+    direct = LearnedRegistration.from_random_init(3, SMALL).register(frames[0], frames[1])
+    assert np.allclose(loaded.register(frames[0], frames[1]).T_a_b, direct.T_a_b)
+
+
+def test_bad_checkpoints_raise_checkpoint_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = RegistrationModel(SMALL)
+    wrong = _save(tmp_path / "v.pt", model)
+    data = torch.load(wrong, weights_only=True)
+    data["model_version"] = MODEL_VERSION + 1
+    torch.save(data, wrong)
+    with pytest.raises(CheckpointError, match="model version"):
+        LearnedRegistration(wrong)
+    corrupt = tmp_path / "c.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(corrupt)
+    other_arch = _save(tmp_path / "a.pt", RegistrationModel(ModelConfig(encoder_width=8)))
+    data = torch.load(other_arch, weights_only=True)
+    data["model_config"]["encoder_width"] = 16  # config says 16, weights are 8 wide
+    torch.save(data, other_arch)
+    with pytest.raises(CheckpointError, match="do not fit"):
+        LearnedRegistration(other_arch)
+    monkeypatch.setattr(learned, "DEFAULT_WEIGHTS", tmp_path / "missing.pt")
+    with pytest.raises(CheckpointError, match="no shipped weights"):
+        LearnedRegistration()
+
+
+def test_registered_by_name() -> None:
+    from recon.pairwise import make_method
+
+    method = make_method("learned", random_init=True, config=SMALL)
+    assert method.name == "learned"

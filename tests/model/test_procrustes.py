@@ -1,0 +1,73 @@
+"""Weighted Procrustes: exact recovery, reflections, robustness of the randomized variant."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from recon.geometry import make_pose, so3_exp
+from recon.model.procrustes import randomized_procrustes, transform, weighted_information, weighted_procrustes
+
+
+def _pose(seed: int) -> torch.Tensor:
+    rng = np.random.default_rng(seed)
+    return torch.from_numpy(make_pose(so3_exp(rng.normal(size=3) * 0.5), rng.normal(size=3)))
+
+
+def test_recovers_known_transform_exactly() -> None:
+    torch.manual_seed(0)
+    T = _pose(1)
+    x_b = torch.randn(2, 50, 3, dtype=torch.float64)
+    x_a = transform(T, x_b)
+    w = torch.rand(2, 50, dtype=torch.float64) + 0.1
+    est = weighted_procrustes(x_a, x_b, w)
+    assert est.dtype == torch.float64
+    assert torch.allclose(est, T.expand(2, 4, 4), atol=1e-10)
+
+
+def test_weights_select_the_fitted_subset() -> None:
+    torch.manual_seed(0)
+    T = _pose(2)
+    x_b = torch.randn(1, 40, 3, dtype=torch.float64)
+    x_a = transform(T, x_b)
+    x_a[0, 20:] += torch.randn(20, 3, dtype=torch.float64)  # corrupted half with zero weight
+    w = torch.cat([torch.ones(20), torch.zeros(20)]).double()[None]
+    assert torch.allclose(weighted_procrustes(x_a, x_b, w)[0], T, atol=1e-10)
+
+
+def test_reflection_gives_a_proper_rotation() -> None:
+    # b is a mirror image of a (z flipped) of near-planar points: the best orthogonal map is the
+    # reflection; the reflection-safe fit must return det(R) = +1 (here close to the identity).
+    torch.manual_seed(0)
+    x_a = torch.randn(1, 60, 3, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.01], dtype=torch.float64)
+    x_b = x_a * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
+    R = weighted_procrustes(x_a, x_b, torch.ones(1, 60, dtype=torch.float64))[0, :3, :3]
+    assert torch.det(R) > 0.999
+    assert torch.allclose(R, torch.eye(3, dtype=torch.float64), atol=0.05)
+
+
+def test_randomized_subsets_survive_40_percent_outliers() -> None:
+    gen = torch.Generator().manual_seed(0)
+    T = _pose(3)
+    k = 400
+    x_b = torch.randn(1, k, 3, generator=gen, dtype=torch.float64) + torch.tensor([0, 0, 3.0], dtype=torch.float64)
+    x_a = transform(T, x_b) + 0.002 * torch.randn(1, k, 3, generator=gen, dtype=torch.float64)
+    bad = torch.randperm(k, generator=gen)[: int(0.4 * k)]
+    x_a[0, bad] = torch.randn(len(bad), 3, generator=gen, dtype=torch.float64) * 2.0
+    w = torch.ones(1, k, dtype=torch.float64)
+    plain = weighted_procrustes(x_a, x_b, w)[0]
+    robust = randomized_procrustes(x_a, x_b, w, subsets=100, subset_size=8, generator=gen)[0]
+    err = lambda E: float(torch.linalg.norm(E[:3, 3] - T[:3, 3]))  # noqa: E731
+    assert err(plain) > 0.1  # the plain fit is pulled off by the outliers
+    assert err(robust) < 0.05
+
+
+def test_information_is_symmetric_positive_definite() -> None:
+    T = _pose(4).numpy()
+    rng = np.random.default_rng(0)
+    x_b = rng.normal(size=(100, 3)) + [0, 0, 2]
+    x_a = x_b @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.01, size=(100, 3))
+    info, sigma = weighted_information(x_a, x_b, np.ones(100), T)
+    assert np.allclose(info, info.T)
+    assert np.all(np.linalg.eigvalsh(info) > 0)
+    assert 0.005 < sigma < 0.02
