@@ -15,7 +15,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from recon.errors import ConfigError
 
-__all__ = ["MISSING", "Config", "InputConfig", "load_config", "to_yaml", "config_dict"]
+__all__ = ["MISSING", "Config", "InputConfig", "ModelConfig", "TrainConfig", "load_config", "to_yaml", "config_dict"]
 
 
 @dataclass
@@ -32,6 +32,206 @@ class InputConfig:
     stop: int = -1
     """First frame and one past the last frame to use; -1 = to the end."""
     step: int = 1
+    color_topic: str = ""
+    """MCAP: the colour image topic; empty = the one colour image topic the recording has."""
+    depth_topic: str = ""
+    """MCAP: the depth image topic; empty = the one depth image topic the recording has."""
+    camera_info_topic: str = ""
+    """MCAP: the camera info / calibration topic; empty = the one beside the colour topic."""
+
+
+@dataclass
+class ModelConfig:
+    """The paper's registration model: architecture, matching, alignment, rendering and loss weights.
+
+    Options ending in ``_train`` / ``_test`` apply during training / inference separately, as the paper
+    ablates them (Sec. 5.3). Architecture fields are stored in every checkpoint; a checkpoint only loads
+    into a model with the same architecture.
+    """
+
+    image_height: int = 96
+    image_width: int = 128
+    """Input size the frames are resized to (the paper: 128 x 128). Must be divisible by ``coarse_factor``."""
+    feature_dim: int = 32
+    """F, features per pixel (the paper: 32)."""
+    encoder_width: int = 32
+    """Channels inside the encoder (the paper's ResNet-18 layer1: 64; 32 is 2x cheaper on CPU)."""
+    encoder_shared_blocks: bool = True
+    """Reuse the first residual stage as the second (the original code's ``layer2 = resnet.layer1``)."""
+    autocast_bf16: bool = True
+    """Run the encoder under bfloat16 autocast on CPU (features within cosine 0.99998 of float32)."""
+    num_correspondences: int = 400
+    """k, correspondences kept, half from each direction."""
+    ratio_test_train: bool = True
+    ratio_test_test: bool = True
+    """Weigh by Lowe's ratio (w = 1 - D1 / D2); off: w = 1 - D1 (feature distance only, the ablation)."""
+    matching_train: str = "coarse_to_fine"
+    matching_test: str = "coarse_to_fine"
+    """``full`` (exact, every point against every point), ``coarse_to_fine`` (approximate: shortlist
+    on a pooled grid, then exact among the shortlisted full-resolution pixels) or ``random_grid`` (exact on a
+    random stride-2 subset of pixels, the feasibility run's training shortcut)."""
+    coarse_factor: int = 4
+    """Pooling factor of the coarse grid for ``coarse_to_fine``."""
+    coarse_candidates: int = 16
+    """Coarse cells shortlisted per source cell for ``coarse_to_fine``."""
+    randomized_train: bool = True
+    randomized_test: bool = True
+    """Randomized optimisation (t subsets, lowest weighted residual wins); off: one fit on all k."""
+    subsets_train: int = 10
+    subsets_test: int = 100
+    subset_size_train: int = 80
+    subset_size_test: int = 80
+    subset_selection: str = "distance"
+    """How the best subset fit is chosen: ``squared`` (the paper's Eq. 4: weighted squared residual over
+    all k) or ``distance`` (weighted mean distance; robust to gross outliers, see procrustes.py)."""
+    render_mode: str = "other"
+    """``other``: render each view from the other view's cloud (the paper); ``joint``: both clouds (ablation)."""
+    render_radius: float = 2.0
+    """Splat radius in pixels."""
+    render_depth_tau: float = 0.05
+    """Soft z-buffer temperature in metres: a point this far behind the nearest one weighs e^-1 as much."""
+    loss_rgb: float = 1.0
+    loss_depth: float = 1.0
+    loss_corr: float = 0.1
+    min_valid_points: int = 400
+    """Inference: a frame with fewer valid-depth pixels at the model's resolution fails the pair."""
+    min_correspondences: int = 20
+    """Inference: fewer correspondences with a positive weight than this fails the pair."""
+    inlier_threshold: float = 0.05
+    """Inference: residual (metres) under which a correspondence counts for the confidence."""
+    seed: int = 0
+    """Seed of the random subsets at inference (so a pair always gets the same answer)."""
+
+
+@dataclass
+class TrainConfig:
+    """Unsupervised training (Sec. 4 of the paper): pairs a fixed frame gap apart, Adam, no pose labels."""
+
+    steps: int = 200_000
+    batch_size: int = 8
+    """Pairs per step."""
+    lr: float = 1e-4
+    beta1: float = 0.9
+    beta2: float = 0.99
+    frame_gap: int = 20
+    gap_jitter: int = 0
+    """Draw each pair's gap uniformly from [frame_gap - gap_jitter, frame_gap + gap_jitter]."""
+    seed: int = 0
+    device: str = "auto"
+    """``auto`` (CUDA when present), ``cpu`` or ``cuda[:N]``."""
+    num_threads: int = 1
+    """CPU threads for torch (one beat two on a busy 2-core machine, 6x); 0 = torch's default."""
+    grad_clip: float = 10.0
+    """Clip the gradient norm (0 = off); a near-degenerate SVD occasionally gives huge gradients."""
+    checkpoint_every: int = 250
+    log_every: int = 10
+    val_every: int = 250
+    val_pairs: int = 16
+    """Validation pairs (from sequences with ground truth; monitoring only, never in the loss)."""
+    cache_frames: int = 4000
+    """Resized frames kept in memory (about 90 KB each at 96 x 128)."""
+
+
+@dataclass
+class PoseGraphConfig:
+    """Pose-graph optimisation (``recon.posegraph``): GTSAM Pose3 graph, robust to wrong loop closures."""
+
+    robust: str = "gnc"
+    """How loop edges are treated: ``gnc`` (graduated non-convexity, truncated least squares, trusted edges
+    as known inliers), ``cauchy`` (Cauchy kernel on loop edges, plain Levenberg-Marquardt) or ``none``
+    (every edge Gaussian)."""
+    include_loops: bool = True
+    """False: leave loop edges out (odometry and bridge edges only)."""
+    inlier_probability: float = 0.99
+    """Inlier threshold as a chi-square probability (6 degrees of freedom): a loop whose squared whitened
+    residual exceeds the quantile (16.8 at 0.99) is an outlier; GNC's truncation level, and the test that
+    classifies loops after a Cauchy solve. Higher keeps more loops."""
+    inlier_weight: float = 0.5
+    """``robust=gnc``: a loop edge is kept when its final GNC weight exceeds this."""
+    cauchy_scale: float = 3.0
+    """Cauchy kernel scale in whitened residual units (``robust=cauchy``)."""
+    prior_sigma: float = 1e-6
+    """Sigma (radians and metres) of the prior holding node 0 at its initial pose."""
+    max_iterations: int = 100
+    """Levenberg-Marquardt iterations per solve."""
+    gnc_max_iterations: int = 100
+    """GNC outer iterations (each one a Levenberg-Marquardt solve)."""
+    relative_error_tol: float = 1e-5
+    """Levenberg-Marquardt stops when the error decreases by less than this fraction."""
+    disconnected: str = "error"
+    """Nodes not linked to node 0 by odometry or bridge edges: ``error`` (ValueError) or ``anchor`` (keep each
+    such component at its initial poses with a prior on its first node)."""
+
+
+@dataclass
+class FuseConfig:
+    """TSDF fusion (``recon.fuse``): Open3D ``VoxelBlockGrid`` integration and mesh extraction."""
+
+    voxel_size: float = 0.01
+    """Voxel edge in metres."""
+    block_resolution: int = 16
+    """Voxels per block edge (8 or 16)."""
+    block_count: int = 4000
+    """Blocks allocated up front (the CPU hash map grows when full; each block holds
+    ``block_resolution^3`` voxels of 20 bytes: 82 KB at 16)."""
+    trunc_voxel_multiplier: float = 8.0
+    """Truncation distance in voxels (8 x 1 cm = 8 cm)."""
+    depth_min: float = 0.1
+    depth_max: float = 3.0
+    """Depth outside [depth_min, depth_max] metres is ignored."""
+    every_kth: int = 1
+    """Integrate every k-th frame only."""
+    weight_threshold: float = 3.0
+    """Mesh only voxels observed at least this many times (fewer frames than this give an empty mesh)."""
+    min_fragment_triangles: int = 100
+    """Drop connected mesh pieces with fewer triangles than this (0 = keep all)."""
+    min_fragment_fraction: float = 0.0
+    """Also drop pieces smaller than this fraction of the largest piece's triangles (0 = off)."""
+    device: str = "CPU:0"
+    """Open3D device (``CPU:0`` or ``CUDA:0``)."""
+
+
+@dataclass
+class LoopConfig:
+    """Loop closures (``recon.loops``): candidates by appearance and by proximity in the current pose
+    estimate, each verified by pairwise registration and a depth-overlap check."""
+
+    enabled: bool = True
+    method: str = "learned"
+    """Pairwise method (a ``recon.pairwise`` name) that registers each candidate, e.g. ``sift-refit``."""
+    min_frame_gap: int = 30
+    """Candidates join keyframes at least this far apart in ``keyframe_ids`` (frame indices), so that
+    neighbours along the trajectory, which odometry already links, are not taken for loops."""
+    appearance_top_k: int = 3
+    """Appearance candidates per keyframe: its k most similar keyframes beyond the gap (0 = off)."""
+    appearance_min_similarity: float = 0.85
+    """Cosine similarity of the global descriptors below which no appearance candidate is made. Calibrated
+    for ``recon.loops.appearance_descriptor``; other descriptors (pooled learned features) need their own."""
+    proximity_radius: float = 0.5
+    """Proximity candidates: camera centres within this many metres in the current estimate (0 = off)."""
+    proximity_max_angle_deg: float = 30.0
+    """... and optical axes within this many degrees of each other."""
+    max_candidates: int = 200
+    """At most this many candidates in all, taken alternately from the best appearance and proximity ones."""
+    min_confidence: float = 0.3
+    """Verification: the registration's confidence (inlier ratio) must reach this."""
+    min_overlap: float = 0.3
+    """Verification: fraction of frame j's valid depth pixels that, moved into frame i by the registered
+    pose, land inside frame i's image with depth agreeing with frame i's depth."""
+    max_residual: float = 0.05
+    """Verification: median |depth difference| in metres over the pixels of j that land on valid depth in i."""
+    depth_tolerance: float = 0.04
+    """Depth agreement for the overlap: |difference| <= max(this many metres, ``depth_tolerance_rel`` * depth)."""
+    depth_tolerance_rel: float = 0.03
+    overlap_stride: int = 2
+    """Use every n-th pixel (in both directions) of frame j for the overlap check."""
+    max_estimate_translation: float = 0.0
+    """Reject a loop whose pose differs from the current estimate's relative pose by more than this many
+    metres (0 = off: drift is what loops correct, so this only suits a trusted estimate)."""
+    max_estimate_rotation_deg: float = 0.0
+    """The same for rotation, degrees (0 = off)."""
+    batch_size: int = 8
+    """Candidates registered per ``register_many`` call (methods that batch, e.g. ``learned`` on a GPU)."""
 
 
 @dataclass
@@ -39,6 +239,11 @@ class Config:
     """The whole configuration; each section belongs to one stage."""
 
     input: InputConfig = field(default_factory=InputConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    optimize: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    fuse: FuseConfig = field(default_factory=FuseConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)
 
 
 def _schema() -> Any:
