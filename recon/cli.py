@@ -70,6 +70,28 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default=None, help="pairwise method (default: the shipped learned model)")
     p.set_defaults(func=_cmd_demo)
 
+    p = sub.add_parser("train", help="train the pairwise model on raw sequences (no pose labels)")
+    p.add_argument("sequences", type=Path, nargs="+", metavar="SEQ")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint folder; rerunning resumes from it")
+    p.add_argument("--val", type=Path, action="append", default=[], help="validation sequence (monitoring only)")
+    p.add_argument("--no-resume", action="store_true", help="start over even if --out has a checkpoint")
+    _add_config_options(p)
+    _add_input_options(p)
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("pairs", help="evaluate a pairwise method on a sequence with ground truth")
+    p.add_argument("sequence", type=Path)
+    p.add_argument("--method", default="learned", help="learned, sift, sift-refit, orb, fpfh, odometry-hybrid, ...")
+    p.add_argument("--gap", type=int, default=20, help="frames between the two views of a pair")
+    p.add_argument("--stride", type=int, default=1, help="first frames of consecutive pairs are this far apart")
+    p.add_argument("--checkpoint", type=Path, default=None, help="learned: weights (default: the shipped ones)")
+    p.add_argument(
+        "--option", action="append", default=[], metavar="KEY=VALUE", help="method option, e.g. subsets_test=20"
+    )
+    p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the summary as JSON")
+    _add_input_options(p)
+    p.set_defaults(func=_cmd_pairs)
+
     p = sub.add_parser("config", help="configuration tools")
     csub = p.add_subparsers(metavar="ACTION")
     d = csub.add_parser("dump", help="print the resolved configuration (the defaults when no options)")
@@ -175,6 +197,60 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     console.print(f"trajectory: {result.trajectory_path}")
     console.print(f"ATE RMSE: {result.ate_rmse_m * 100:.2f} cm over {result.frames} frames ({result.method})")
     return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from recon.config import load_config
+    from recon.io import open_sequence
+    from recon.train import train
+
+    config = load_config(args.config, args.overrides)
+    options = _input_options(args)
+    sequences = [open_sequence(path, **options) for path in args.sequences]
+    val = [open_sequence(path, **options) for path in args.val]
+    with _progress("training") as progress:
+
+        def report(p) -> None:  # noqa: ANN001  (recon.train.TrainProgress)
+            progress(p.step, p.steps)
+            console.print(
+                f"step {p.step}/{p.steps}  loss {p.losses.get('total', float('nan')):.4f}  "
+                f"{p.pairs_per_s:.2f} pairs/s  {p.seconds_per_step:.2f} s/step"
+                + (f"  val {p.validation}" if p.validation else ""),
+                highlight=False,
+            )
+
+        result = train(sequences, config, args.out, val_sequences=val, resume=not args.no_resume, progress=report)
+    console.print(f"model: {result.model_path}")
+    return 0
+
+
+def _cmd_pairs(args: argparse.Namespace) -> int:
+    from recon.io import open_sequence
+    from recon.io.report import write_json
+    from recon.pairwise import make_method
+    from recon.pairwise.evaluation import evaluate_pairs, format_summary_table
+
+    options: dict[str, Any] = dict(_parse_option(item) for item in args.option)
+    if args.checkpoint is not None:
+        options["checkpoint"] = args.checkpoint
+    method = make_method(args.method, **options)
+    sequence = open_sequence(args.sequence, **_input_options(args))
+    with _progress(f"pairs ({args.method})") as progress:
+        evaluation = evaluate_pairs(sequence, method, gap=args.gap, stride=args.stride, progress=progress)
+    sys.stdout.write(format_summary_table({args.method: evaluation.summary}) + "\n")
+    if args.json is not None:
+        write_json(args.json, evaluation.summary)
+    return 0
+
+
+def _parse_option(item: str) -> tuple[str, Any]:
+    """``key=value`` with the value read as YAML (numbers, booleans, strings)."""
+    import yaml
+
+    if "=" not in item:
+        raise ReconError(f"--option {item}: expected key=value")
+    key, value = item.split("=", 1)
+    return key, yaml.safe_load(value)
 
 
 def _cmd_config_dump(args: argparse.Namespace) -> int:

@@ -137,3 +137,48 @@ def test_config_file_with_unknown_key_names_the_file(capsys, tmp_path: Path) -> 
     bad.write_text("input:\n  depht_max: 3\n")
     code, _, err = run(capsys, "config", "dump", "--config", str(bad))
     assert code == 2 and "bad.yaml" in err and "depht_max" in err
+
+
+PAIRS_KEYS = [
+    "pairs",
+    "failed",
+    "rot_acc_5",
+    "rot_acc_10",
+    "rot_acc_45",
+    "rot_mean",
+    "rot_median",
+    "trans_acc_5",
+    "trans_acc_10",
+    "trans_acc_25",
+    "trans_mean",
+    "trans_median",
+    "chamfer_acc_1",
+    "chamfer_acc_5",
+    "chamfer_acc_10",
+    "chamfer_mean",
+    "chamfer_median",
+    "ms_median",
+]
+
+
+def test_pairs_json_has_the_flat_keys(capsys, shared_data: Path, tmp_path: Path) -> None:
+    sequence = shared_data / "sun3d-studyroom" / "fragment-2-rgbd-frames"
+    out = tmp_path / "pairs.json"
+    code, stdout, _ = run(
+        capsys, "pairs", str(sequence), "--method", "sift-refit", "--stride", "10", "--json", str(out)
+    )
+    assert code == 0 and "sift-refit" in stdout
+    summary = json.loads(out.read_text())
+    assert set(PAIRS_KEYS) <= set(summary)
+    assert summary["pairs"] == 3  # pairs (0, 20), (10, 30), (20, 40) of 50 frames
+    assert summary["rot_acc_5"] == 100.0  # SIFT + refit is reliable on this fragment at gap 20
+
+
+def test_pairs_without_ground_truth_is_an_error(capsys, shared_data: Path) -> None:
+    code, _, err = run(capsys, "pairs", str(shared_data / "open3d-samples"), "--method", "identity", "--gap", "2")
+    assert code == 2 and "ground-truth" in err
+
+
+def test_pairs_unknown_method_lists_the_names(capsys, shared_data: Path) -> None:
+    code, _, err = run(capsys, "pairs", str(shared_data / "tum-fr1-desk-9"), "--method", "nope")
+    assert code == 2 and "sift-refit" in err
