@@ -1,0 +1,301 @@
+"""TSDF fusion of RGB-D frames at known poses into a coloured triangle mesh (Open3D ``VoxelBlockGrid``).
+
+Frames are streamed: only the voxel grid stays in memory. Poses are ``T_world_cam`` (camera-to-world,
+metres); Open3D wants the extrinsic world-to-camera, ``inv(T_world_cam)``. The mesh comes back in the world
+frame, metres.
+
+Open3D details this module relies on (open3d 0.20, checked in its integration kernel):
+
+- Depth is float32 metres with ``depth_scale=1.0`` (Open3D divides by the scale), which then requires the
+  colour as float32 in [0, 1]; the other accepted pair is uint16 depth with uint8 colour. Colour is stored
+  scaled to [0, 255] and comes back in [0, 1] from ``extract_triangle_mesh``.
+- A voxel projects to the pixel ``int(u)`` (truncation), i.e. Open3D's pixel centres are at ``u + 0.5``.
+  recon puts pixel centres at integer ``u`` (``recon.geometry.pixel_grid``), so the principal point is
+  shifted by half a pixel in the intrinsic matrix handed to Open3D.
+- The legacy ``ScalableTSDFVolume`` integrates nothing in open3d 0.20 (an empty mesh, silently); it is not used.
+
+After extraction, connected pieces of the mesh with too few triangles (floating specks from depth noise
+or from outliers seen in a few frames) are removed (``remove_small_fragments``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+import open3d.core as o3c
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from recon.config import FuseConfig
+from recon.errors import ConfigError
+from recon.geometry import invert_pose
+from recon.types import Frame, Intrinsics
+
+__all__ = ["MeshData", "ProgressCallback", "fuse_frames", "remove_small_fragments", "triangle_components"]
+
+logger = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[int, int], None]
+"""Called as ``progress(frames_integrated, frames_to_integrate)`` after each integrated frame."""
+
+FrameInput = tuple[np.ndarray, np.ndarray] | Frame
+"""(color (H, W, 3) uint8 RGB, depth (H, W) float32 metres, 0 invalid), or a ``recon.types.Frame``."""
+
+
+@dataclass
+class MeshData:
+    """A triangle mesh as arrays (the field order of ``recon.io.mesh.MeshArrays``).
+
+    vertices: (V, 3) float64, world frame, metres. triangles: (F, 3) int64 indices into vertices.
+    colors: (V, 3) float64 RGB in [0, 1].
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    colors: np.ndarray
+
+    @staticmethod
+    def empty() -> MeshData:
+        return MeshData(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3)))
+
+    @property
+    def is_empty(self) -> bool:
+        return len(self.triangles) == 0
+
+
+# ------------------------------------------------------------------------------------------------ fusion
+
+
+def fuse_frames(
+    frames: Iterable[FrameInput],
+    poses: np.ndarray,
+    intrinsics: Intrinsics,
+    config: FuseConfig | None = None,
+    progress: ProgressCallback | None = None,
+) -> MeshData:
+    """Integrate frames into a TSDF at the given poses and extract the coloured mesh.
+
+    frames: iterable (consumed once, streamed) of (color (H, W, 3) uint8 RGB, depth (H, W) float32 metres,
+    0 invalid) or ``Frame`` objects, one per pose. poses: (N, 4, 4) float64 ``T_world_cam``
+    (camera-to-world), metres. intrinsics: the pinhole camera of the images (distortion is ignored, with a
+    warning). Every ``config.every_kth`` frame is integrated, starting with frame 0.
+
+    Returns the mesh in the world frame (metres) with small fragments removed; an empty ``MeshData`` (and
+    a warning) when nothing was observed often enough (``config.weight_threshold``). Raises ValueError when
+    the frame count differs from the pose count, or a frame's size differs from the intrinsics.
+    """
+    config = config if config is not None else FuseConfig()
+    _check_config(config)
+    poses = _check_poses(poses)
+    if intrinsics.distortion and any(intrinsics.distortion):
+        logger.warning("fusing images with lens distortion %s as if undistorted", intrinsics.distortion)
+    device = o3c.Device(config.device)
+    grid = _make_grid(config, device)
+    K = _open3d_intrinsic(intrinsics)
+
+    start = time.perf_counter()
+    integrated, skipped = _integrate_stream(grid, frames, poses, K, intrinsics, config, device, progress)
+    integrate_seconds = time.perf_counter() - start
+    if skipped:
+        logger.warning(
+            "%d of %d frames had no valid depth in [%.2f, %.2f] m",
+            skipped,
+            integrated + skipped,
+            config.depth_min,
+            config.depth_max,
+        )
+
+    mesh = _extract(grid, config)
+    n_before = len(mesh.triangles)
+    mesh = remove_small_fragments(mesh, config.min_fragment_triangles, config.min_fragment_fraction)
+    logger.info(
+        "fused %d frames in %.2f s (%.1f ms/frame, %d blocks); mesh %d vertices, %d triangles "
+        "(%d in small fragments removed); %.2f s in all",
+        integrated,
+        integrate_seconds,
+        1000.0 * integrate_seconds / max(integrated, 1),
+        grid.hashmap().size(),
+        len(mesh.vertices),
+        len(mesh.triangles),
+        n_before - len(mesh.triangles),
+        time.perf_counter() - start,
+    )
+    if mesh.is_empty:
+        logger.warning(
+            "fusion produced an empty mesh: check the poses, depth units and depth_min/depth_max "
+            "(weight_threshold %.1f needs that many observations per voxel)",
+            config.weight_threshold,
+        )
+    return mesh
+
+
+def _integrate_stream(
+    grid: o3d.t.geometry.VoxelBlockGrid,
+    frames: Iterable[FrameInput],
+    poses: np.ndarray,
+    K: o3c.Tensor,
+    intrinsics: Intrinsics,
+    config: FuseConfig,
+    device: o3c.Device,
+    progress: ProgressCallback | None,
+) -> tuple[int, int]:
+    """Integrate every ``every_kth`` frame; returns (frames integrated, frames skipped for lack of depth)."""
+    total = len(range(0, len(poses), config.every_kth))
+    seen = integrated = skipped = 0
+    for index, frame in enumerate(frames):
+        seen = index + 1
+        if index >= len(poses):
+            raise ValueError(f"more frames than poses ({len(poses)})")
+        if index % config.every_kth:
+            continue
+        color, depth = _frame_arrays(frame, intrinsics, index)
+        if _integrate(grid, color, depth, poses[index], K, config, device):
+            integrated += 1
+        else:
+            skipped += 1
+        if progress is not None:
+            progress(integrated + skipped, total)
+    if seen != len(poses):
+        raise ValueError(f"{seen} frames for {len(poses)} poses")
+    return integrated, skipped
+
+
+def _make_grid(config: FuseConfig, device: o3c.Device) -> o3d.t.geometry.VoxelBlockGrid:
+    return o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)),
+        voxel_size=float(config.voxel_size),
+        block_resolution=int(config.block_resolution),
+        block_count=int(config.block_count),
+        device=device,
+    )
+
+
+def _open3d_intrinsic(intrinsics: Intrinsics) -> o3c.Tensor:
+    """(3, 3) float64 camera matrix for Open3D: principal point shifted by +0.5 px (pixel centres at u + 0.5)."""
+    K = intrinsics.K.copy()
+    K[0, 2] += 0.5
+    K[1, 2] += 0.5
+    return o3c.Tensor(K, o3c.float64)
+
+
+def _frame_arrays(frame: FrameInput, intrinsics: Intrinsics, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """(color (H, W, 3) uint8, depth (H, W) float32 metres) of a frame, checked against the intrinsics."""
+    color, depth = (frame.color, frame.depth) if isinstance(frame, Frame) else frame
+    size = (intrinsics.height, intrinsics.width)
+    if depth.shape != size or color.shape[:2] != size or color.ndim != 3 or color.shape[2] != 3:
+        raise ValueError(
+            f"frame {index}: colour {color.shape} / depth {depth.shape} do not match the intrinsics "
+            f"({intrinsics.width}x{intrinsics.height})"
+        )
+    return color, depth
+
+
+def _integrate(
+    grid: o3d.t.geometry.VoxelBlockGrid,
+    color: np.ndarray,
+    depth: np.ndarray,
+    T_world_cam: np.ndarray,
+    K: o3c.Tensor,
+    config: FuseConfig,
+    device: o3c.Device,
+) -> bool:
+    """Integrate one frame; depth outside [depth_min, depth_max] metres is ignored.
+
+    Returns False (and integrates nothing) when the frame has no valid depth in that range.
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    depth = np.where((depth >= config.depth_min) & (depth <= config.depth_max), depth, np.float32(0.0))
+    if not np.any(depth > 0):
+        return False  # Open3D raises on a frame that touches no block
+    color01 = np.ascontiguousarray(color, dtype=np.float32) * np.float32(1.0 / 255.0)
+    depth_image = o3d.t.geometry.Image(o3c.Tensor.from_numpy(np.ascontiguousarray(depth)).to(device))
+    color_image = o3d.t.geometry.Image(o3c.Tensor.from_numpy(color01).to(device))
+    extrinsic = o3c.Tensor(invert_pose(T_world_cam), o3c.float64)  # world-to-camera
+    depth_max, trunc = float(config.depth_max), float(config.trunc_voxel_multiplier)  # pybind rejects ints
+    blocks = grid.compute_unique_block_coordinates(depth_image, K, extrinsic, 1.0, depth_max, trunc)
+    grid.integrate(blocks, depth_image, color_image, K, K, extrinsic, 1.0, depth_max, trunc)
+    return True
+
+
+def _extract(grid: o3d.t.geometry.VoxelBlockGrid, config: FuseConfig) -> MeshData:
+    if grid.hashmap().size() == 0:
+        return MeshData.empty()
+    mesh = grid.extract_triangle_mesh(weight_threshold=float(config.weight_threshold)).cpu()
+    if "positions" not in mesh.vertex or mesh.vertex.positions.shape[0] == 0 or "indices" not in mesh.triangle:
+        return MeshData.empty()
+    vertices = mesh.vertex.positions.numpy().astype(np.float64)
+    triangles = mesh.triangle.indices.numpy().astype(np.int64)
+    if "colors" in mesh.vertex:
+        colors = np.clip(mesh.vertex.colors.numpy().astype(np.float64), 0.0, 1.0)
+    else:
+        colors = np.zeros_like(vertices)
+    return MeshData(vertices, triangles, colors)
+
+
+# ----------------------------------------------------------------------------------------- clean-up
+
+
+def remove_small_fragments(mesh: MeshData, min_triangles: int, min_fraction: float = 0.0) -> MeshData:
+    """Drop connected pieces with fewer than ``min_triangles`` triangles or fewer than ``min_fraction`` of the
+    largest piece's; vertices no triangle uses are dropped too (indices renumbered, colours kept aligned).
+
+    Pieces are connected through shared vertices (marching cubes shares the vertices of adjacent triangles).
+    """
+    if mesh.is_empty or (min_triangles <= 1 and min_fraction <= 0):
+        return mesh
+    labels = triangle_components(mesh.triangles, len(mesh.vertices))
+    sizes = np.bincount(labels)
+    limit = max(min_triangles, min_fraction * sizes.max())
+    keep = sizes[labels] >= limit
+    return _keep_triangles(mesh, keep)
+
+
+def triangle_components(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(F,) int component label of each triangle (F, 3), components joined by shared vertices."""
+    rows = np.concatenate([triangles[:, 0], triangles[:, 1]])
+    cols = np.concatenate([triangles[:, 1], triangles[:, 2]])
+    graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
+    _, vertex_labels = connected_components(graph, directed=False)
+    return vertex_labels[triangles[:, 0]]
+
+
+def _keep_triangles(mesh: MeshData, keep: np.ndarray) -> MeshData:
+    triangles = mesh.triangles[keep]
+    used = np.zeros(len(mesh.vertices), dtype=bool)
+    used[triangles.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    return MeshData(mesh.vertices[used], new_index[triangles].astype(np.int64), mesh.colors[used])
+
+
+# ------------------------------------------------------------------------------------------- checking
+
+
+def _check_config(config: FuseConfig) -> None:
+    if config.voxel_size <= 0:
+        raise ConfigError(f"fuse.voxel_size must be > 0 metres, got {config.voxel_size}")
+    if config.block_resolution < 2 or config.block_count < 1:
+        raise ConfigError("fuse.block_resolution must be >= 2 and fuse.block_count >= 1")
+    if config.every_kth < 1:
+        raise ConfigError(f"fuse.every_kth must be >= 1, got {config.every_kth}")
+    if not 0 <= config.depth_min < config.depth_max:
+        raise ConfigError(
+            f"fuse.depth_min / depth_max must satisfy 0 <= min < max, got {config.depth_min}, {config.depth_max}"
+        )
+    if config.trunc_voxel_multiplier <= 0:
+        raise ConfigError(f"fuse.trunc_voxel_multiplier must be > 0, got {config.trunc_voxel_multiplier}")
+
+
+def _check_poses(poses: np.ndarray) -> np.ndarray:
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must be (N, 4, 4) T_world_cam, got shape {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError("poses contain NaN or infinite values")
+    return poses
