@@ -68,9 +68,10 @@ def open_sequence(path: str | Path, format: str | None = None, **options: Any) -
 
 def _register_builtin() -> None:
     # Imported here so that each reader module can import this package's helpers.
-    from recon.io import frames, generic, open3d_folder, scannet, tum
+    # recon.io.mcap imports the mcap packages only when an MCAP is opened.
+    from recon.io import frames, generic, mcap, open3d_folder, scannet, tum
 
-    for module in (generic, scannet, tum, frames, open3d_folder):
+    for module in (generic, scannet, tum, frames, open3d_folder, mcap):
         register(module.READER)
 
 

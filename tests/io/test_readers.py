@@ -142,7 +142,7 @@ def test_detection_order_of_shared_data(shared_data: Path) -> None:
 
 
 def test_registry_holds_every_reader() -> None:
-    assert set(FORMATS) == {"generic", "scannet", "tum", "frames", "open3d"}
+    assert set(FORMATS) == {"generic", "scannet", "tum", "frames", "open3d", "mcap"}
     assert list(FORMATS)[:3] == ["generic", "scannet", "tum"]
 
 
