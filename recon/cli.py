@@ -92,6 +92,13 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_input_options(p)
     p.set_defaults(func=_cmd_pairs)
 
+    p = sub.add_parser("convert", help="convert a sequence to a TUM folder or a ROS 2 MCAP (depth lossless in mm)")
+    p.add_argument("src", type=Path)
+    p.add_argument("dst", type=Path, help="*.mcap for MCAP, anything else for a TUM folder")
+    p.add_argument("--overwrite", action="store_true")
+    _add_input_options(p)
+    p.set_defaults(func=_cmd_convert)
+
     p = sub.add_parser("config", help="configuration tools")
     csub = p.add_subparsers(metavar="ACTION")
     d = csub.add_parser("dump", help="print the resolved configuration (the defaults when no options)")
@@ -251,6 +258,17 @@ def _parse_option(item: str) -> tuple[str, Any]:
         raise ReconError(f"--option {item}: expected key=value")
     key, value = item.split("=", 1)
     return key, yaml.safe_load(value)
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from recon.io import open_sequence
+    from recon.io.convert import convert_sequence, output_format
+
+    sequence = open_sequence(args.src, **_input_options(args))
+    fmt = output_format(args.dst)
+    out = convert_sequence(sequence, args.dst, fmt, overwrite=args.overwrite)
+    console.print(f"wrote {len(sequence)} frames as {fmt}: {out}")
+    return 0
 
 
 def _cmd_config_dump(args: argparse.Namespace) -> int:

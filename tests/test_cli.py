@@ -182,3 +182,17 @@ def test_pairs_without_ground_truth_is_an_error(capsys, shared_data: Path) -> No
 def test_pairs_unknown_method_lists_the_names(capsys, shared_data: Path) -> None:
     code, _, err = run(capsys, "pairs", str(shared_data / "tum-fr1-desk-9"), "--method", "nope")
     assert code == 2 and "sift-refit" in err
+
+
+@pytest.mark.parametrize("target", ["tum9.mcap", "tum9_folder"])
+def test_convert_round_trip_keeps_frames_and_depth(capsys, shared_data: Path, tmp_path: Path, target: str) -> None:
+    from recon.io import open_sequence
+
+    source = shared_data / "tum-fr1-desk-9"
+    code, _, _ = run(capsys, "convert", str(source), str(tmp_path / target))
+    assert code == 0
+    original, converted = open_sequence(source), open_sequence(tmp_path / target)
+    assert len(converted) == len(original) and converted.intrinsics == original.intrinsics
+    np.testing.assert_array_equal(converted[4].color, original[4].color)
+    assert np.abs(converted[4].depth - original[4].depth).max() <= 0.0005 + 1e-6  # mm grid (MCAP) / 0.2 mm (TUM)
+    np.testing.assert_allclose(converted.ground_truth.poses, original.ground_truth.poses, atol=1e-9)
