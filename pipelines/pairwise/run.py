@@ -57,6 +57,8 @@ LEARNED_ROWS: list[Row] = [
     ("learned (untrained)", "learned", {"random_init": True}),
     ("learned: no ratio test (inference)", "learned", {"ratio_test_test": False}),
     ("learned: no randomized optimisation (inference)", "learned", {"randomized_test": False}),
+    # The accuracy cost of the coarse-to-fine speed-up: the same weights with exact dense matching.
+    ("learned: exact matching (inference)", "learned", {"matching_test": "full"}),
 ]
 
 SUBSETS = (5, 10, 20, 50, 100, 200)
