@@ -48,6 +48,13 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(metavar="COMMAND")
 
+    p = sub.add_parser("run", help="reconstruct a sequence: trajectory, mesh and report into a run directory")
+    p.add_argument("sequence", type=Path)
+    p.add_argument("--out", type=Path, default=None, help="run directory (default: runs/<sequence name>)")
+    p.add_argument("--force", default=None, metavar="STAGE", help="rerun from this stage even if cached")
+    _add_config_options(p)
+    p.set_defaults(func=_cmd_run)
+
     p = sub.add_parser("info", help="describe a sequence: format, frames, intrinsics, depth, ground truth")
     p.add_argument("path", type=Path)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -152,6 +159,43 @@ def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
             bar.update(task, completed=done, total=total)
 
         yield update
+
+
+@contextlib.contextmanager
+def _stage_progress() -> Iterator[Callable[[str, int, int], None]]:
+    """One progress bar per pipeline stage; yields the pipeline's ``progress(stage, done, total)``."""
+    columns = (*Progress.get_default_columns(), MofNCompleteColumn())
+    with Progress(*columns, console=err_console, transient=True) as bar:
+        tasks: dict[str, Any] = {}
+
+        def update(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        yield update
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from recon.config import load_config
+    from recon.pipeline import run_pipeline
+
+    config = load_config(args.config, args.overrides)
+    out = args.out if args.out is not None else Path("runs") / args.sequence.resolve().name
+    with _stage_progress() as progress:
+        result = run_pipeline(args.sequence, out, config, force=args.force, progress=progress)
+    _print_run_summary(result)
+    return 0
+
+
+def _print_run_summary(result: Any) -> None:  # recon.pipeline.RunResult
+    for stage in result.stages:
+        console.print(f"  {stage.name:<9} {stage.status:<7} {stage.wall_seconds:7.1f} s", highlight=False)
+    if result.ate_rmse_m is not None:
+        console.print(f"ATE RMSE: {result.ate_rmse_m * 100:.2f} cm", highlight=False)
+    for name in ("mesh.ply", "trajectory.tum", "report.html"):
+        if name in result.outputs:
+            console.print(f"{name}: {result.outputs[name]}", highlight=False)
 
 
 def _cmd_info(args: argparse.Namespace) -> int:

@@ -15,7 +15,19 @@ from omegaconf.errors import OmegaConfBaseException
 
 from recon.errors import ConfigError
 
-__all__ = ["MISSING", "Config", "InputConfig", "ModelConfig", "TrainConfig", "load_config", "to_yaml", "config_dict"]
+__all__ = [
+    "MISSING",
+    "Config",
+    "ExportConfig",
+    "InputConfig",
+    "ModelConfig",
+    "RegisterConfig",
+    "RunConfig",
+    "TrainConfig",
+    "config_dict",
+    "load_config",
+    "to_yaml",
+]
 
 
 @dataclass
@@ -107,9 +119,11 @@ class ModelConfig:
 class TrainConfig:
     """Unsupervised training (Sec. 4 of the paper): pairs a fixed frame gap apart, Adam, no pose labels."""
 
-    steps: int = 200_000
-    batch_size: int = 8
-    """Pairs per step."""
+    steps: int = 100
+    """The default is the budget of ``recon run``'s train stage (fine-tuning the shipped model on the sequence
+    itself); ``configs/cpu.yaml`` (3,500) and ``configs/paper.yaml`` (200,000, the paper's) train from scratch."""
+    batch_size: int = 2
+    """Pairs per step (the paper: 8, in ``configs/paper.yaml``)."""
     lr: float = 1e-4
     beta1: float = 0.9
     beta2: float = 0.99
@@ -236,6 +250,108 @@ class LoopConfig:
 
 
 @dataclass
+class RegisterConfig:
+    """The register stage (``recon.register.register_sequence``): keyframes, pairwise edges between them,
+    geometric refinement, bridging of failed pairs, and the poses of the frames between keyframes."""
+
+    method: str = "learned"
+    """Pairwise method (a ``recon.pairwise`` name) for keyframe edges and loop closures, e.g. ``sift-refit``."""
+    checkpoint: str = ""
+    """``learned`` only: a ``model.pt`` path; empty = the train stage's adapted model, or the shipped weights
+    when ``train.steps=0``; ``random-init`` = the untrained network (seed ``model.seed``)."""
+    keyframe_policy: str = "every_n"
+    """``every_n``: every ``keyframe_every``-th frame; ``motion``: a new keyframe when the motion tracked by
+    RGB-D odometry since the last one exceeds ``keyframe_translation`` / ``keyframe_rotation_deg`` or its
+    depth overlap drops below ``keyframe_min_overlap``."""
+    keyframe_every: int = 5
+    """``every_n``: frames between keyframes. Measured (learned + hybrid refinement, ATE): RedKitchen 1000 frames
+    4.6 cm at 5 with skip edges, 4.8 cm at 3 without; SUN3D fragment-2 1.35 vs 2.2 cm; but RedKitchen frames
+    0-299 3.5 vs 2.0 cm. About 6 fps end to end either way on the 2 shared cores."""
+    keyframe_translation: float = 0.08
+    """``motion``: metres of camera motion since the last keyframe that start a new one."""
+    keyframe_rotation_deg: float = 8.0
+    """``motion``: degrees of rotation since the last keyframe that start a new one."""
+    keyframe_min_overlap: float = 0.6
+    """``motion``: a frame whose depth overlap with the last keyframe falls below this starts a new one."""
+    keyframe_max_gap: int = 30
+    """``motion``: at most this many frames between keyframes."""
+    min_depth_pixels: int = 1000
+    """A frame with fewer valid depth pixels (at its own resolution) is never a keyframe; a scheduled keyframe
+    moves to the next frame that has enough."""
+    skip_edges: bool = True
+    """Also register keyframes k and k + 2 (judged by the robust solver like loops; rescue a blurred keyframe).
+    They double the pairwise registrations; see ``keyframe_every`` for what they changed."""
+    refine: bool = True
+    """Refine each pairwise pose with Open3D tensor RGB-D odometry initialised from it."""
+    refine_method: str = "hybrid"
+    """``point-to-plane`` or ``hybrid`` (depth + intensity)."""
+    refine_width: int = 320
+    """Image width for refinement (320: half of 640 x 480, 2-4x faster than full size and as accurate here);
+    narrower images are used as they are. Depth is subsampled, colour area-averaged."""
+    refine_iterations: list[int] = field(default_factory=lambda: [10, 10, 5])
+    """Gauss-Newton iterations per pyramid level, coarsest first."""
+    refine_depth_max: float = 4.0
+    """Depth beyond this many metres is ignored by the refinement."""
+    refine_min_fitness: float = 0.6
+    """Accept a refinement only when its inlier fraction (of frame b's valid depth pixels) reaches this..."""
+    refine_max_translation: float = 0.05
+    """... and it moves the initial pose by at most this many metres ..."""
+    refine_max_rotation_deg: float = 5.0
+    """... and at most this many degrees."""
+    min_overlap: float = 0.3
+    """Geometric check of every edge: fraction of frame b's depth that agrees with frame a's under the pose
+    (``recon.loops.depth_overlap`` with the ``loops`` tolerances); below it the pair counts as failed."""
+    max_residual: float = 0.05
+    """Geometric check: median depth disagreement in metres above which the pair counts as failed."""
+    overlap_stride: int = 8
+    """Pixel stride of the geometric check and of the information matrix's points (8: 4800 points at
+    640 x 480, about 5 ms; stride 4 took 17 ms here)."""
+    sigma_translation: float = 0.01
+    """Edge noise, metres: a refined edge's information is the mean point-to-point J^T J of its agreeing depth
+    points divided by this squared (so a well-spread cloud gives this translation sigma)."""
+    sigma_translation_unrefined: float = 0.03
+    """The same for an edge whose refinement was off or rejected (the learned model alone, 96 x 128)."""
+    bridge_sigma_translation: float = 0.2
+    """A failed consecutive pair is bridged by constant velocity with this translation sigma, metres ..."""
+    bridge_sigma_rotation_deg: float = 10.0
+    """... and this rotation sigma, degrees (weak: any real edge over the gap outweighs it)."""
+    lost_after_frames: int = 60
+    """A run of more than this many frames without a registered keyframe pair (failures, frames without depth)
+    ends a segment: the next usable keyframe starts a new one (see ``recon.pipeline``: the largest segment is
+    reconstructed, the others are reported). A failure before a segment's first registered pair ends it too
+    (there is no motion to bridge with)."""
+    intermediate: str = "interpolate"
+    """Poses of the frames between keyframes: ``interpolate`` (between the optimised keyframe poses, by
+    timestamp: linear in translation, slerp in rotation) or ``odometry`` (RGB-D odometry to the previous
+    keyframe, composed with its optimised pose; interpolation where it fails)."""
+
+
+@dataclass
+class ExportConfig:
+    """The export stage: which extra files to write beside mesh.ply, the trajectories and the report."""
+
+    glb: bool = False
+    """Also write mesh.glb (through trimesh)."""
+    obj: bool = False
+    """Also write mesh.obj (through trimesh)."""
+    plot: bool = True
+    """Write trajectory.png (top view; estimate vs ground truth where present, coloured by error)."""
+    rpe_delta: int = 1
+    """RPE step in frames for report.json."""
+
+
+@dataclass
+class RunConfig:
+    """How ``recon run`` executes (no effect on results)."""
+
+    num_threads: int = 1
+    """torch threads for the learned model (0 = torch's default). One thread registered a pair in 98 ms on the
+    2-core machine, two threads in 616 ms: Open3D's odometry and fusion (and anything else) use the other core."""
+    frame_cache: int = 32
+    """Decoded full-resolution frames kept in memory per stage (about 2 MB each at 640 x 480)."""
+
+
+@dataclass
 class Config:
     """The whole configuration; each section belongs to one stage."""
 
@@ -245,6 +361,9 @@ class Config:
     optimize: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     fuse: FuseConfig = field(default_factory=FuseConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)
+    register: RegisterConfig = field(default_factory=RegisterConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+    run: RunConfig = field(default_factory=RunConfig)
 
 
 def _schema() -> Any:

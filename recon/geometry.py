@@ -119,7 +119,7 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -
     span = times[hi] - times[lo]
     alpha = np.clip(np.where(span > 0, (query - times[lo]) / np.where(span > 0, span, 1), 0.0), 0, 1)
     out = np.empty((len(query), 4, 4))
-    for k, (a, b, s) in enumerate(zip(lo, hi, alpha)):
+    for k, (a, b, s) in enumerate(zip(lo, hi, alpha, strict=True)):
         Ra, Rb = poses[a, :3, :3], poses[b, :3, :3]
         R = Ra @ so3_exp(s * so3_log(Ra.T @ Rb))
         t = (1 - s) * poses[a, :3, 3] + s * poses[b, :3, 3]

@@ -1,17 +1,68 @@
-"""The register stage: relative poses between consecutive frames, chained into a trajectory."""
+"""The register stage: keyframes, pairwise edges between them, and the motion of the frames in between.
+
+``register_sequence`` picks keyframes (every N frames, or when the motion tracked by RGB-D odometry
+since the last one is large enough), registers each keyframe to the previous one (and, optionally, to the
+one before that: skip edges) with a pairwise method, refines each pose with Open3D tensor RGB-D odometry
+initialised from it (``RefinedRegistration``), and checks it geometrically (depth agreement). A pair that
+fails is bridged by a weak constant-velocity edge; a long run of failures ends a segment. The result holds
+the keyframes, the edges with their information matrices and quality scores, the chained initial poses,
+an appearance descriptor per keyframe (for loop candidates) and, where tracked, each non-keyframe's pose
+relative to its keyframe.
+
+``chain_consecutive`` is the simplest odometry: every frame registered to the next and chained.
+
+Conventions (``recon.types``): poses are ``T_world_cam`` (camera-to-world, metres); an edge ``T_i_j`` maps
+points of camera j into camera i; information matrices are (6, 6), ordered (rotation, translation), for a
+perturbation on the left of the pose.
+"""
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
+import cv2
 import numpy as np
+import open3d as o3d
 
-from recon.pairwise.base import PairwiseMethod
-from recon.types import PairResult, Sequence, Trajectory
+from recon.config import LoopConfig, RegisterConfig
+from recon.errors import ConfigError, InputError
+from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp, so3_log
+from recon.loops import appearance_descriptor, depth_overlap
+from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
+from recon.types import Frame, PairResult, Sequence, Trajectory
+
+__all__ = [
+    "ChainResult",
+    "EdgeEstimate",
+    "FrameCache",
+    "RefinedRegistration",
+    "Refinement",
+    "RegisterResult",
+    "RegisteredEdge",
+    "chain_consecutive",
+    "edge_information",
+    "refine_pose",
+    "register_sequence",
+    "scale_motion",
+]
 
 logger = logging.getLogger(__name__)
+
+FrameGetter = Callable[[int], "Frame | None"]
+"""Frame index -> decoded ``Frame``, or None where the frame cannot be decoded."""
+
+ProgressCallback = Callable[[int, int], None]
+
+EDGE_ORIGINS = ("odometry", "skip", "bridge")
+"""``odometry``: keyframes k-1, k; ``skip``: k-2, k; ``bridge``: a constant-velocity stand-in for a failed k-1, k."""
+
+
+# ----------------------------------------------------------------------------------------- simple chain
 
 
 @dataclass
@@ -56,3 +107,722 @@ def chain_consecutive(
         if progress is not None:
             progress(i + 1, n - 1)
     return ChainResult(Trajectory(sequence.timestamps, poses), edges, bridged)
+
+
+# ------------------------------------------------------------------------------------------ frame cache
+
+
+class FrameCache:
+    """Decoded frames of a sequence by index, the ``capacity`` most recently used kept (LRU).
+
+    ``get(i)`` returns None (and records the reason in ``unreadable``) for a frame whose images cannot
+    be decoded, so that one corrupt file is reported rather than fatal. ``decodes`` counts decodes.
+    """
+
+    def __init__(self, sequence: Sequence, capacity: int = 32) -> None:
+        self.sequence = sequence
+        self.capacity = max(int(capacity), 1)
+        self._cache: OrderedDict[int, Frame | None] = OrderedDict()
+        self.decodes = 0
+        self.unreadable: dict[int, str] = {}
+
+    def __call__(self, index: int) -> Frame | None:
+        return self.get(index)
+
+    def get(self, index: int) -> Frame | None:
+        index = int(index)
+        if index in self._cache:
+            self._cache.move_to_end(index)
+            return self._cache[index]
+        self.decodes += 1
+        try:
+            frame: Frame | None = self.sequence[index]
+        except InputError as exc:
+            logger.warning("frame %d cannot be read: %s", index, exc)
+            self.unreadable[index] = str(exc)
+            frame = None
+        self._cache[index] = frame
+        if len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)
+        return frame
+
+    def require(self, index: int) -> Frame:
+        """``get`` for a frame known to be readable (InputError otherwise)."""
+        frame = self.get(index)
+        if frame is None:
+            raise InputError(self.sequence.source or self.sequence.name, f"frame {index} cannot be read")
+        return frame
+
+
+def valid_depth_pixels(frame: Frame | None, depth_max: float = np.inf) -> int:
+    """Pixels with finite depth in (0, depth_max] metres; 0 for a missing frame."""
+    if frame is None:
+        return 0
+    d = frame.depth
+    return int(np.count_nonzero(np.isfinite(d) & (d > 0) & (d <= depth_max)))
+
+
+# ---------------------------------------------------------------------------------------- refinement
+
+
+@dataclass
+class Refinement:
+    """RGB-D odometry of frame b onto frame a from an initial pose.
+
+    T_a_b: (4, 4) the refined pose (points of b into a; the initial pose when not ``accepted``).
+    fitness: fraction of b's valid depth pixels with an inlier correspondence. moved_m / moved_deg: how far
+    the refinement moved the initial pose. reason: why it was not accepted ('' when it was).
+    """
+
+    T_a_b: np.ndarray
+    accepted: bool
+    fitness: float = 0.0
+    moved_m: float = float("nan")
+    moved_deg: float = float("nan")
+    reason: str = ""
+    seconds: float = 0.0
+
+
+_ODOMETRY_METHODS = {
+    "point-to-plane": o3d.t.pipelines.odometry.Method.PointToPlane,
+    "hybrid": o3d.t.pipelines.odometry.Method.Hybrid,
+}
+
+
+def _odometry_image(frame: Frame, scale: float, depth_max: float) -> tuple[o3d.t.geometry.RGBDImage, np.ndarray, float]:
+    """(Open3D RGBD image, K (3, 3), fraction of valid depth pixels) of a frame at ``scale``.
+
+    Depth is subsampled at the nearest pixel (averaging would invent depths at edges), colour area-averaged;
+    K follows ``Intrinsics.scaled`` (pixel centres at integer coordinates).
+    """
+    color, depth, intr = frame.color, np.asarray(frame.depth, dtype=np.float32), frame.intrinsics
+    h0, w0 = depth.shape
+    if scale != 1.0:
+        w, h = max(int(round(w0 * scale)), 8), max(int(round(h0 * scale)), 8)
+        rows = np.clip(np.floor((np.arange(h) + 0.5) * h0 / h), 0, h0 - 1).astype(np.int64)
+        cols = np.clip(np.floor((np.arange(w) + 0.5) * w0 / w), 0, w0 - 1).astype(np.int64)
+        depth = depth[np.ix_(rows, cols)]
+        color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
+        intr = intr.scaled(w, h)
+    depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= depth_max), depth, np.float32(0.0))
+    valid = float(np.count_nonzero(depth)) / depth.size
+    image = o3d.t.geometry.RGBDImage(
+        o3d.t.geometry.Image(np.ascontiguousarray(color)),
+        o3d.t.geometry.Image(np.ascontiguousarray(depth, dtype=np.float32)),
+    )
+    return image, intr.K, valid
+
+
+def refine_pose(frame_a: Frame, frame_b: Frame, init_T_a_b: np.ndarray, config: RegisterConfig) -> Refinement:
+    """Refine ``T_a_b`` (points of b into a) with Open3D tensor multi-scale RGB-D odometry from ``init_T_a_b``.
+
+    Frame b is Open3D's source and a its target, so Open3D's source-to-target transformation is ``T_a_b``.
+    Accepted when the inlier fraction reaches ``config.refine_min_fitness`` and the pose moved by at most
+    ``refine_max_translation`` metres and ``refine_max_rotation_deg`` degrees from the initial one.
+    """
+    start = time.perf_counter()
+    init = np.asarray(init_T_a_b, dtype=np.float64)
+    if config.refine_method not in _ODOMETRY_METHODS:
+        raise ConfigError(f"register.refine_method: {config.refine_method!r} is not one of {tuple(_ODOMETRY_METHODS)}")
+    scale = min(1.0, config.refine_width / frame_b.depth.shape[1])
+    source, K, valid_b = _odometry_image(frame_b, scale, config.refine_depth_max)
+    target, _, _ = _odometry_image(frame_a, scale, config.refine_depth_max)
+    if valid_b <= 0:
+        return Refinement(init, False, reason="frame b has no valid depth", seconds=time.perf_counter() - start)
+    criteria = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(int(n)) for n in config.refine_iterations]
+    try:
+        result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+            source,
+            target,
+            o3d.core.Tensor(K, o3d.core.float64),
+            o3d.core.Tensor(init),
+            1.0,
+            float(config.refine_depth_max),
+            criteria,
+            _ODOMETRY_METHODS[config.refine_method],
+        )
+    except RuntimeError as exc:  # Open3D raises on degenerate systems (too few correspondences)
+        return Refinement(init, False, reason=f"odometry failed: {exc}", seconds=time.perf_counter() - start)
+    T = result.transformation.numpy().astype(np.float64)
+    seconds = time.perf_counter() - start
+    if not np.all(np.isfinite(T)):
+        return Refinement(init, False, reason="odometry returned a non-finite pose", seconds=seconds)
+    fitness = float(result.fitness) / valid_b
+    delta = invert_pose(init) @ T
+    moved_m, moved_deg = float(np.linalg.norm(delta[:3, 3])), float(rotation_angle_deg(delta[:3, :3]))
+    problems = []
+    if fitness < config.refine_min_fitness:
+        problems.append(f"inlier fraction {fitness:.3f} < {config.refine_min_fitness}")
+    if moved_m > config.refine_max_translation:
+        problems.append(f"moved {moved_m:.3f} m > {config.refine_max_translation}")
+    if moved_deg > config.refine_max_rotation_deg:
+        problems.append(f"moved {moved_deg:.2f} deg > {config.refine_max_rotation_deg}")
+    if problems:
+        return Refinement(
+            init, False, fitness, moved_m, moved_deg, "refinement rejected: " + "; ".join(problems), seconds
+        )
+    return Refinement(T, True, fitness, moved_m, moved_deg, "", seconds)
+
+
+def edge_information(points_i: np.ndarray, points_j: np.ndarray, T_i_j: np.ndarray, sigma: float) -> np.ndarray:
+    """(6, 6) information of ``T_i_j`` (rotation, translation; left perturbation) with translation sigma ``sigma``.
+
+    points_i, points_j: (N, 3) agreeing depth points of the two cameras, metres. The mean point-to-point
+    J^T J over the points (its translation block is the identity; its rotation block grows with the
+    points' spread) divided by ``sigma^2`` (metres): the shape comes from the geometry, the scale from a
+    calibrated per-edge noise, not from the point count (thousands of pixels are not independent
+    measurements of a pose, and counting them as such would make every edge absurdly certain).
+    """
+    n = len(points_i)
+    if n < 3:
+        return np.zeros((6, 6))
+    info, s = correspondence_information(points_i, points_j, T_i_j)
+    mean = info * s**2 / n
+    out = mean / sigma**2
+    return 0.5 * (out + out.T)
+
+
+def _positive_definite(M: np.ndarray) -> bool:
+    return bool(M.shape == (6, 6) and np.all(np.isfinite(M)) and np.linalg.eigvalsh(M)[0] > 1e-9)
+
+
+@dataclass
+class EdgeEstimate:
+    """A registered, refined and checked pair: ``result`` (a ``PairResult``, ``T_a_b``) plus how it came about.
+
+    refined: the odometry refinement was accepted. fallback: the base method failed and the pose came from
+    refining the caller's initial guess. quality: depth overlap (fraction of b's depth agreeing with a's)
+    under the final pose, in [0, 1]; residual: median depth disagreement, metres. base_confidence: the
+    base method's. refine_fitness: the odometry inlier fraction (NaN when not run).
+    """
+
+    result: PairResult
+    refined: bool = False
+    fallback: bool = False
+    quality: float = 0.0
+    residual: float = float("nan")
+    base_confidence: float = 0.0
+    refine_fitness: float = float("nan")
+    refine_reason: str = ""
+
+    @property
+    def success(self) -> bool:
+        return self.result.success
+
+
+class RefinedRegistration(PairwiseMethodBase):
+    """A pairwise method wrapped with geometric refinement, a depth-agreement check and calibrated information.
+
+    For each pair: the base method's ``T_a_b``; then, with ``config.refine``, tensor RGB-D odometry from it
+    (``refine_pose``), kept when accepted; then ``depth_overlap`` under the final pose must reach
+    ``config.min_overlap`` with a median residual at most ``config.max_residual``. The information matrix is
+    ``edge_information`` of the agreeing points with sigma ``config.sigma_translation`` (refined) or
+    ``config.sigma_translation_unrefined``, so every edge, odometry or loop, has the same noise model.
+    The confidence is the odometry inlier fraction where refined, else the base method's.
+    """
+
+    name = "refined"
+
+    def __init__(self, base: PairwiseMethod, config: RegisterConfig, loop_config: LoopConfig | None = None) -> None:
+        self.base = base
+        self.config = config
+        loops = loop_config if loop_config is not None else LoopConfig()
+        self.tolerance, self.tolerance_rel = loops.depth_tolerance, loops.depth_tolerance_rel
+        self.name = f"{getattr(base, 'name', 'method')}+refine" if config.refine else getattr(base, "name", "method")
+
+    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+        return self.estimate_many([(frame_a, frame_b)])[0].result
+
+    def register_many(self, pairs: list[tuple[Frame, Frame]]) -> list[PairResult]:
+        return [e.result for e in self.estimate_many(pairs)]
+
+    def estimate_many(
+        self, pairs: list[tuple[Frame, Frame]], inits: list[np.ndarray | None] | None = None
+    ) -> list[EdgeEstimate]:
+        """One ``EdgeEstimate`` per (frame_a, frame_b); ``inits`` (optional, per pair) are guesses of ``T_a_b``
+        refined when the base method fails (e.g. constant velocity for consecutive keyframes)."""
+        bases = register_many(self.base, pairs) if pairs else []
+        guesses = inits if inits is not None else [None] * len(pairs)
+        return [self._finish(a, b, r, g) for (a, b), r, g in zip(pairs, bases, guesses, strict=True)]
+
+    def _finish(self, frame_a: Frame, frame_b: Frame, base: PairResult, guess: np.ndarray | None) -> EdgeEstimate:
+        start = time.perf_counter()
+        cfg = self.config
+        T = np.asarray(base.T_a_b, dtype=np.float64) if base.success else None
+        refined = fallback = False
+        fitness, refine_reason = float("nan"), ""
+        start_pose = T if T is not None else guess
+        if cfg.refine and start_pose is not None:
+            ref = refine_pose(frame_a, frame_b, start_pose, cfg)
+            fitness, refine_reason = ref.fitness, ref.reason
+            if ref.accepted:
+                T, refined, fallback = ref.T_a_b, True, T is None
+        extra = {"base_confidence": float(base.confidence), "refine_fitness": fitness, "refine_reason": refine_reason}
+
+        def failed(reason: str, quality: float = 0.0, residual: float = float("nan")) -> EdgeEstimate:
+            seconds = base.seconds + time.perf_counter() - start
+            return EdgeEstimate(PairResult.failed(reason, seconds), quality=quality, residual=residual, **extra)
+
+        if T is None:
+            reason = f"{base.reason}" + (f"; fallback {refine_reason}" if refine_reason else "")
+            return failed(reason or "registration failed")
+        ov = depth_overlap(frame_a, frame_b, T, self.tolerance, self.tolerance_rel, cfg.overlap_stride)
+        problems = []
+        if ov.overlap < cfg.min_overlap:
+            problems.append(f"depth overlap {ov.overlap:.3f} < {cfg.min_overlap}")
+        if not ov.residual <= cfg.max_residual:
+            problems.append(f"depth residual {ov.residual:.4f} m > {cfg.max_residual}")
+        if problems:
+            return failed("geometric check: " + "; ".join(problems), ov.overlap, ov.residual)
+        sigma = cfg.sigma_translation if refined else cfg.sigma_translation_unrefined
+        info = edge_information(ov.points_i, ov.points_j, T, sigma)
+        if not _positive_definite(info):
+            return failed("degenerate geometry (information not positive definite)", ov.overlap, ov.residual)
+        confidence = fitness if refined else float(base.confidence)
+        result = PairResult(
+            T_a_b=T,
+            success=True,
+            confidence=float(np.clip(confidence, 0.0, 1.0)),
+            information=info,
+            seconds=base.seconds + time.perf_counter() - start,
+        )
+        return EdgeEstimate(result, refined, fallback, ov.overlap, ov.residual, **extra)
+
+
+# ------------------------------------------------------------------------------------------- results
+
+
+@dataclass
+class RegisteredEdge:
+    """An edge between keyframes with frame indices i < j.
+
+    T_i_j: (4, 4) maps points of camera j into camera i. information: (6, 6), (rotation, translation), left
+    perturbation. origin: one of ``EDGE_ORIGINS``. refined: odometry refinement accepted. confidence,
+    quality (depth overlap in [0, 1]; 0 for bridges), residual (metres; NaN for bridges).
+    """
+
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    information: np.ndarray
+    origin: str
+    refined: bool = False
+    confidence: float = 0.0
+    quality: float = 0.0
+    residual: float = float("nan")
+
+
+@dataclass
+class RegisterResult:
+    """The register stage's output.
+
+    keyframes: (K,) frame indices, increasing. segment: (K,) segment number of each keyframe (0, 1, ...; a new
+    segment starts where tracking was lost for good). initial_poses: (K, 4, 4) chained ``T_world_cam`` per
+    keyframe, each segment's first keyframe at the identity. edges: successful and bridge edges.
+    descriptors: (K, D) float32 appearance descriptors (``recon.loops.appearance_descriptor``).
+    frame_status: (N,) int8 per frame: 1 usable depth, 0 no usable depth or unreadable, -1 not examined.
+    tracked_frames, tracked_anchor, tracked_relative: (M,), (M,), (M, 4, 4): frames whose pose relative to keyframe
+    frame ``tracked_anchor`` was measured by odometry, ``T_anchor_frame``. failures: report entries (dicts).
+    counts: attempted / failed pairs per origin. seconds: time per part.
+    """
+
+    keyframes: np.ndarray
+    segment: np.ndarray
+    initial_poses: np.ndarray
+    edges: list[RegisteredEdge]
+    descriptors: np.ndarray
+    frame_status: np.ndarray
+    tracked_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    tracked_anchor: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    tracked_relative: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    failures: list[dict[str, Any]] = field(default_factory=list)
+    counts: dict[str, int] = field(default_factory=dict)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Arrays for an ``.npz`` (no pickled objects)."""
+        e = self.edges
+        return {
+            "keyframes": np.asarray(self.keyframes, dtype=np.int64),
+            "segment": np.asarray(self.segment, dtype=np.int64),
+            "initial_poses": np.asarray(self.initial_poses, dtype=np.float64).reshape(-1, 4, 4),
+            "descriptors": np.asarray(self.descriptors, dtype=np.float32),
+            "frame_status": np.asarray(self.frame_status, dtype=np.int8),
+            "edge_i": np.array([x.i for x in e], dtype=np.int64),
+            "edge_j": np.array([x.j for x in e], dtype=np.int64),
+            "edge_T": np.array([x.T_i_j for x in e], dtype=np.float64).reshape(-1, 4, 4),
+            "edge_information": np.array([x.information for x in e], dtype=np.float64).reshape(-1, 6, 6),
+            "edge_origin": np.array([x.origin for x in e], dtype="<U16"),
+            "edge_refined": np.array([x.refined for x in e], dtype=bool),
+            "edge_confidence": np.array([x.confidence for x in e], dtype=np.float64),
+            "edge_quality": np.array([x.quality for x in e], dtype=np.float64),
+            "edge_residual": np.array([x.residual for x in e], dtype=np.float64),
+            "tracked_frames": np.asarray(self.tracked_frames, dtype=np.int64),
+            "tracked_anchor": np.asarray(self.tracked_anchor, dtype=np.int64),
+            "tracked_relative": np.asarray(self.tracked_relative, dtype=np.float64).reshape(-1, 4, 4),
+        }
+
+    def to_meta(self) -> dict[str, Any]:
+        """The JSON part: failures, counts, timings."""
+        return {"failures": self.failures, "counts": self.counts, "seconds": self.seconds}
+
+    @classmethod
+    def from_record(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> RegisterResult:
+        edges = [
+            RegisteredEdge(
+                int(arrays["edge_i"][k]),
+                int(arrays["edge_j"][k]),
+                arrays["edge_T"][k],
+                arrays["edge_information"][k],
+                str(arrays["edge_origin"][k]),
+                bool(arrays["edge_refined"][k]),
+                float(arrays["edge_confidence"][k]),
+                float(arrays["edge_quality"][k]),
+                float(arrays["edge_residual"][k]),
+            )
+            for k in range(len(arrays["edge_i"]))
+        ]
+        return cls(
+            keyframes=arrays["keyframes"],
+            segment=arrays["segment"],
+            initial_poses=arrays["initial_poses"],
+            edges=edges,
+            descriptors=arrays["descriptors"],
+            frame_status=arrays["frame_status"],
+            tracked_frames=arrays["tracked_frames"],
+            tracked_anchor=arrays["tracked_anchor"],
+            tracked_relative=arrays["tracked_relative"],
+            failures=list(meta.get("failures", [])),
+            counts=dict(meta.get("counts", {})),
+            seconds=dict(meta.get("seconds", {})),
+        )
+
+    def segment_keyframes(self, label: int) -> np.ndarray:
+        """(K_s,) positions (into ``keyframes``) of segment ``label``'s keyframes."""
+        return np.flatnonzero(np.asarray(self.segment) == label)
+
+
+# ---------------------------------------------------------------------------------------- the stage
+
+
+def scale_motion(T: np.ndarray, s: float) -> np.ndarray:
+    """``T`` (4, 4) scaled to ``s`` times its motion: rotation angle and translation times ``s``."""
+    return make_pose(so3_exp(s * so3_log(T[:3, :3])), s * T[:3, 3])
+
+
+def _check_config(config: RegisterConfig) -> None:
+    if config.keyframe_policy not in ("every_n", "motion"):
+        raise ConfigError(f"register.keyframe_policy: {config.keyframe_policy!r} is not one of ('every_n', 'motion')")
+    if config.intermediate not in ("interpolate", "odometry"):
+        raise ConfigError(f"register.intermediate: {config.intermediate!r} is not one of ('interpolate', 'odometry')")
+    if config.keyframe_every < 1 or config.keyframe_max_gap < 1:
+        raise ConfigError("register.keyframe_every and register.keyframe_max_gap must be >= 1")
+    if config.refine_method not in _ODOMETRY_METHODS:
+        raise ConfigError(f"register.refine_method: {config.refine_method!r} is not one of {tuple(_ODOMETRY_METHODS)}")
+    if config.refine_width < 16 or not config.refine_iterations:
+        raise ConfigError("register.refine_width must be >= 16 and register.refine_iterations non-empty")
+    if min(config.sigma_translation, config.sigma_translation_unrefined, config.bridge_sigma_translation) <= 0:
+        raise ConfigError("register sigmas must be > 0")
+    if config.bridge_sigma_rotation_deg <= 0 or config.overlap_stride < 1:
+        raise ConfigError("register.bridge_sigma_rotation_deg must be > 0 and register.overlap_stride >= 1")
+
+
+class _Selector:
+    """Yields keyframes (frame index, Frame) in order and records every examined frame's status.
+
+    ``every_n``: the first usable frame of each window of ``keyframe_every`` frames, plus the last usable
+    frame. ``motion``: tracks each frame against the current keyframe with ``refine_pose`` and starts a new
+    keyframe when tracking fails, the motion or gap grows too large, or the depth overlap drops.
+    """
+
+    def __init__(self, frames: FrameGetter, n: int, config: RegisterConfig, loops: LoopConfig) -> None:
+        self.frames, self.n, self.config, self.loops = frames, n, config, loops
+        self.status = np.full(n, -1, dtype=np.int8)
+        self.tracked: dict[int, tuple[int, np.ndarray]] = {}
+
+    def usable(self, index: int) -> tuple[bool, Frame | None]:
+        frame = self.frames(index)
+        ok = valid_depth_pixels(frame) >= self.config.min_depth_pixels
+        self.status[index] = 1 if ok else 0
+        return ok, frame
+
+    def __iter__(self) -> Iterator[tuple[int, Frame]]:
+        if self.config.keyframe_policy == "motion":
+            yield from self._by_motion()
+        else:
+            yield from self._every_n()
+
+    def _every_n(self) -> Iterator[tuple[int, Frame]]:
+        step, last = self.config.keyframe_every, -1
+        for start in range(0, self.n, step):
+            for f in range(start, min(start + step, self.n)):
+                ok, frame = self.usable(f)
+                if ok:
+                    assert frame is not None
+                    last = f
+                    yield f, frame
+                    break
+        for f in range(self.n - 1, last, -1):  # end on the last usable frame, so no frame lies past the last keyframe
+            if self.status[f] == -1:
+                ok, frame = self.usable(f)
+                if ok:
+                    assert frame is not None
+                    yield f, frame
+                    return
+
+    def _by_motion(self) -> Iterator[tuple[int, Frame]]:
+        cfg = self.config
+        key: tuple[int, Frame] | None = None
+        last: tuple[int, Frame] | None = None
+        T_prev = np.eye(4)
+        for f in range(self.n):
+            ok, frame = self.usable(f)
+            if not ok:
+                continue
+            assert frame is not None
+            last = (f, frame)
+            if key is None or f - key[0] >= cfg.keyframe_max_gap or not self._keep(key[1], frame, T_prev, f):
+                key, T_prev = (f, frame), np.eye(4)
+                yield f, frame
+            else:
+                T_prev = self.tracked[f][1]
+        if key is not None and last is not None and last[0] != key[0]:
+            # End on the last usable frame, so that no frame lies past the last keyframe.
+            del self.tracked[last[0]]
+            yield last
+
+    def _keep(self, key_frame: Frame, frame: Frame, T_prev: np.ndarray, f: int) -> bool:
+        """Track ``frame`` against the keyframe; True (and recorded) while it stays within the thresholds."""
+        cfg = self.config
+        ref = refine_pose(key_frame, frame, T_prev, cfg)
+        if not ref.accepted:
+            return False
+        T = ref.T_a_b
+        if (
+            np.linalg.norm(T[:3, 3]) > cfg.keyframe_translation
+            or rotation_angle_deg(T[:3, :3]) > cfg.keyframe_rotation_deg
+        ):
+            return False
+        ov = depth_overlap(key_frame, frame, T, self.loops.depth_tolerance, self.loops.depth_tolerance_rel, 8)
+        if ov.overlap < cfg.keyframe_min_overlap:
+            return False
+        self.tracked[f] = (key_frame.index, T)
+        return True
+
+
+def register_sequence(
+    frames: FrameGetter,
+    timestamps: np.ndarray,
+    method: PairwiseMethod,
+    config: RegisterConfig,
+    loop_config: LoopConfig | None = None,
+    progress: ProgressCallback | None = None,
+) -> RegisterResult:
+    """Keyframes, edges between them and initial poses for a sequence of ``len(timestamps)`` frames.
+
+    frames: frame index -> ``Frame`` (None where unreadable); called in increasing order except for the
+    keyframes re-read by ``intermediate="odometry"``, so a small LRU cache (``FrameCache``) decodes each
+    frame once. timestamps: (N,) seconds. method: the base pairwise method (wrapped in
+    ``RefinedRegistration`` here). Raises nothing for bad frames: they are reported in ``failures``;
+    ``keyframes`` is empty when no frame has usable depth (the caller decides whether that is an error).
+    """
+    _check_config(config)
+    loops = loop_config if loop_config is not None else LoopConfig()
+    start = time.perf_counter()
+    n = len(timestamps)
+    refined = RefinedRegistration(method, config, loops)
+    selector = _Selector(frames, n, config, loops)
+    builder = _GraphBuilder(refined, config)
+    for f, frame in selector:
+        builder.add(f, frame)
+        if progress is not None:
+            progress(f + 1, n)
+    seconds = {"keyframes_and_edges": time.perf_counter() - start}
+    tracked = dict(selector.tracked)
+    if config.intermediate == "odometry" and config.keyframe_policy != "motion":
+        t0 = time.perf_counter()
+        tracked.update(_track_between(frames, builder, config))
+        seconds["intermediate_odometry"] = time.perf_counter() - t0
+    # A frame tracked against a keyframe of a later segment cannot exist; keep only anchors that are keyframes.
+    keyset = set(builder.keyframes)
+    tracked = {f: v for f, v in sorted(tracked.items()) if v[0] in keyset}
+    failures = _frame_failures(selector.status, getattr(frames, "unreadable", {})) + builder.failures
+    result = RegisterResult(
+        keyframes=np.array(builder.keyframes, dtype=np.int64),
+        segment=np.array(builder.segments, dtype=np.int64),
+        initial_poses=np.array(builder.poses, dtype=np.float64).reshape(-1, 4, 4),
+        edges=builder.edges,
+        descriptors=np.array(builder.descriptors, dtype=np.float32) if builder.descriptors else np.zeros((0, 0)),
+        frame_status=selector.status,
+        tracked_frames=np.array(list(tracked), dtype=np.int64),
+        tracked_anchor=np.array([v[0] for v in tracked.values()], dtype=np.int64),
+        tracked_relative=np.array([v[1] for v in tracked.values()], dtype=np.float64).reshape(-1, 4, 4),
+        failures=failures,
+        counts=builder.counts,
+        seconds={**seconds, "total": time.perf_counter() - start},
+    )
+    logger.info(
+        "registered %d frames: %d keyframes in %d segment(s), %d edges (%d bridges), %d failures, %.1f s",
+        n,
+        len(result.keyframes),
+        len(set(builder.segments)),
+        len(result.edges),
+        builder.counts.get("bridge", 0),
+        len(failures),
+        result.seconds["total"],
+    )
+    return result
+
+
+class _GraphBuilder:
+    """Adds keyframes one at a time: registers them to their predecessors, chains poses, bridges, segments."""
+
+    def __init__(self, method: RefinedRegistration, config: RegisterConfig) -> None:
+        self.method, self.config = method, config
+        self.keyframes: list[int] = []
+        self.segments: list[int] = []
+        self.poses: list[np.ndarray] = []
+        self.descriptors: list[np.ndarray] = []
+        self.edges: list[RegisteredEdge] = []
+        self.failures: list[dict[str, Any]] = []
+        self.counts: dict[str, int] = {"odometry": 0, "skip": 0, "bridge": 0, "odometry_failed": 0, "skip_failed": 0}
+        self.window: list[Frame] = []  # the last two keyframes
+        self.last_motion: tuple[np.ndarray, int] | None = None  # (T_{k-1}_k, frame gap) of the last good pair
+        self.last_linked = 0
+
+    def add(self, f: int, frame: Frame) -> None:
+        self.descriptors.append(appearance_descriptor(frame))
+        if not self.keyframes:
+            self._start_segment(f, frame, 0)
+            return
+        prev = self.window[-1]
+        segment = self.segments[-1]
+        pairs: list[tuple[Frame, Frame]] = [(prev, frame)]
+        guess = self._constant_velocity(f - prev.index)
+        inits: list[np.ndarray | None] = [guess]
+        if self.config.skip_edges and len(self.window) == 2 and self.segments[-2] == segment:
+            pairs.append((self.window[0], frame))
+            inits.append(None)
+        estimates = self.method.estimate_many(pairs, inits)
+        consecutive, skip = estimates[0], (estimates[1] if len(estimates) > 1 else None)
+        self._record(prev.index, f, consecutive, "odometry")
+        if skip is not None:
+            self._record(self.window[0].index, f, skip, "skip")
+        if consecutive.success:
+            pose = self.poses[-1] @ consecutive.result.T_a_b
+            self.last_motion = (consecutive.result.T_a_b, f - prev.index)
+        elif skip is not None and skip.success:
+            # The skip edge is judged by the robust solver; a weak trusted bridge with the motion it implies
+            # keeps the graph connected over trusted edges whatever the solver decides.
+            pose = self.poses[-2] @ skip.result.T_a_b
+            self._bridge(prev.index, f, invert_pose(self.poses[-1]) @ pose, consecutive.result.reason)
+        elif self.last_motion is None or f - self.last_linked > self.config.lost_after_frames:
+            # Without any measured motion in this segment a constant-velocity bridge would only say "did not move".
+            why = (
+                "the segment's first keyframe pair failed (no motion to bridge with)"
+                if self.last_motion is None
+                else f"no keyframe pair registered for {f - self.last_linked} frames "
+                f"(> register.lost_after_frames={self.config.lost_after_frames})"
+            )
+            reason = f"{why}: {consecutive.result.reason}; segment {segment + 1} starts"
+            self.failures.append({"kind": "tracking_lost", "frames": [prev.index, f], "reason": reason})
+            logger.warning("keyframes %d-%d: tracking lost, %s", prev.index, f, reason)
+            self._start_segment(f, frame, segment + 1)
+            return
+        else:
+            pose = self.poses[-1] @ guess
+            self._bridge(prev.index, f, guess, consecutive.result.reason)
+        if consecutive.success or (skip is not None and skip.success):
+            self.last_linked = f
+        self._append(f, frame, segment, pose)
+
+    def _start_segment(self, f: int, frame: Frame, segment: int) -> None:
+        self.last_motion, self.last_linked = None, f
+        self._append(f, frame, segment, np.eye(4))
+
+    def _append(self, f: int, frame: Frame, segment: int, pose: np.ndarray) -> None:
+        self.keyframes.append(f)
+        self.segments.append(segment)
+        self.poses.append(pose)
+        self.window = [*self.window[-1:], frame]
+
+    def _constant_velocity(self, gap: int) -> np.ndarray:
+        """The last good relative motion scaled to a gap of ``gap`` frames (identity when there is none)."""
+        if self.last_motion is None:
+            return np.eye(4)
+        T, last_gap = self.last_motion
+        return scale_motion(T, gap / max(last_gap, 1))
+
+    def _record(self, i: int, j: int, estimate: EdgeEstimate, origin: str) -> None:
+        if estimate.success:
+            r = estimate.result
+            self.counts[origin] += 1
+            edge = RegisteredEdge(i, j, r.T_a_b, r.information, origin, estimate.refined, r.confidence)
+            edge.quality, edge.residual = estimate.quality, estimate.residual
+            self.edges.append(edge)
+        else:
+            self.counts[f"{origin}_failed"] += 1
+            self.failures.append({"kind": f"{origin}_pair", "frames": [i, j], "reason": estimate.result.reason})
+            logger.debug("%s pair %d-%d failed: %s", origin, i, j, estimate.result.reason)
+
+    def _bridge(self, i: int, j: int, T: np.ndarray, reason: str) -> None:
+        cfg = self.config
+        sigma_r = np.radians(cfg.bridge_sigma_rotation_deg)
+        info = np.diag([1 / sigma_r**2] * 3 + [1 / cfg.bridge_sigma_translation**2] * 3)
+        self.edges.append(RegisteredEdge(i, j, T, info, "bridge"))
+        self.counts["bridge"] += 1
+        self.failures.append(
+            {"kind": "bridged", "frames": [i, j], "reason": f"bridged with constant velocity: {reason}"}
+        )
+        logger.warning("keyframes %d-%d: bridged with constant velocity (%s)", i, j, reason)
+
+
+def _track_between(
+    frames: FrameGetter, builder: _GraphBuilder, config: RegisterConfig
+) -> dict[int, tuple[int, np.ndarray]]:
+    """``T_k_f`` by RGB-D odometry for the frames f between consecutive keyframes k, k' of a segment.
+
+    Each odometry starts from the chained relative pose T_k_k' interpolated at f's position (so a fast
+    motion still starts near the answer); frames whose refinement is rejected are left to interpolation.
+    """
+    out: dict[int, tuple[int, np.ndarray]] = {}
+    ks, segs, poses = builder.keyframes, builder.segments, builder.poses
+    for p in range(len(ks) - 1):
+        if segs[p] != segs[p + 1] or ks[p + 1] - ks[p] < 2:
+            continue
+        key = frames(ks[p])
+        if key is None:
+            continue
+        T_k_next = invert_pose(poses[p]) @ poses[p + 1]
+        for f in range(ks[p] + 1, ks[p + 1]):
+            frame = frames(f)
+            if valid_depth_pixels(frame) < config.min_depth_pixels:
+                continue
+            assert frame is not None
+            init = scale_motion(T_k_next, (f - ks[p]) / (ks[p + 1] - ks[p]))
+            ref = refine_pose(key, frame, init, config)
+            if ref.accepted:
+                out[f] = (ks[p], ref.T_a_b)
+    return out
+
+
+def _frame_failures(status: np.ndarray, unreadable: dict[int, str]) -> list[dict[str, Any]]:
+    """Report entries for runs of examined frames without usable depth, and for unreadable frames."""
+    out: list[dict[str, Any]] = []
+    bad = np.flatnonzero(status == 0)
+    bad = np.array([b for b in bad if int(b) not in unreadable], dtype=np.int64)
+    if len(bad):
+        breaks = np.flatnonzero(np.diff(bad) > 1)
+        for lo, hi in zip(np.r_[0, breaks + 1], np.r_[breaks, len(bad) - 1], strict=True):
+            first, last = int(bad[lo]), int(bad[hi])
+            out.append(
+                {
+                    "kind": "no_depth",
+                    "frames": [first, last],
+                    "count": last - first + 1,
+                    "reason": "too few valid depth pixels to be a keyframe",
+                }
+            )
+    for index, reason in sorted(unreadable.items()):
+        out.append({"kind": "unreadable", "frames": [index, index], "reason": reason})
+    return out

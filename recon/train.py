@@ -179,6 +179,7 @@ def train(
     val_sequences: list[Sequence] | None = None,
     resume: bool = True,
     progress: Callable[[TrainProgress], None] | None = None,
+    init_checkpoint: str | Path | None = None,
 ) -> TrainResult:
     """Train the model on ``sequences`` for ``config.train.steps`` steps, writing into ``out_dir``.
 
@@ -186,6 +187,9 @@ def train(
     (with ``model_config`` or the default ModelConfig). ``resume``: continue from
     ``out_dir/checkpoint.pt`` when it exists (same configs required; on CPU the continued run is
     bit-identical to an uninterrupted one). ``progress`` is called every ``log_every`` steps.
+    ``init_checkpoint``: a ``model.pt``/``checkpoint.pt`` whose weights (not its optimizer) start the run
+    when there is no checkpoint to resume from (fine-tuning, e.g. the shipped weights); its architecture
+    must match the model config.
     Raises ReconError for a sequence shorter than the frame gap, CheckpointError for a checkpoint
     that does not belong to this run.
     """
@@ -209,6 +213,9 @@ def train(
     if resume and ckpt_path.exists():
         step = _resume(ckpt_path, model, optimizer, generator, mcfg, tcfg)
         logger.info("resuming %s at step %d", ckpt_path, step)
+    elif init_checkpoint is not None:
+        _load_weights(Path(init_checkpoint), model)
+        logger.info("starting from the weights of %s", init_checkpoint)
     _truncate_log(log_path, step)
     val_seqs = [s for s in (val_sequences or []) if s.has_ground_truth]
     val_pairs = _validation_pairs(val_seqs, tcfg.frame_gap, tcfg.val_pairs)
@@ -306,6 +313,19 @@ def _resume(
     except (RuntimeError, KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: cannot resume ({str(exc).splitlines()[0]})") from None
     return int(data["step"])
+
+
+def _load_weights(path: Path, model: RegistrationModel) -> None:
+    """Load a checkpoint's model weights into ``model`` (CheckpointError when the architecture differs)."""
+    data = load_checkpoint(path, MODEL_VERSION)
+    stored = data.get("model_config") or {}
+    mismatch = [k for k, v in model.architecture().items() if k in stored and stored[k] != v]
+    if mismatch:
+        raise CheckpointError(f"{path}: another architecture ({', '.join(mismatch)} differ from the model config)")
+    try:
+        model.load_state_dict(data["model"])
+    except (RuntimeError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{path}: weights do not fit the network ({str(exc).splitlines()[0]})") from None
 
 
 def _append_log(path: Path, record: dict) -> None:

@@ -1,0 +1,129 @@
+"""The export step of ``recon run``: the final files of a run, written through ``recon.io``'s atomic writers.
+
+``evaluate_trajectory`` (pure) scores the estimate against ground truth; ``export_run`` writes mesh.ply
+(+ mesh.glb / mesh.obj on request), trajectory.tum / .kitti / .log, posegraph.g2o and trajectory.png;
+``write_report`` writes config.yaml, report.json and report.html.
+
+Trajectories hold the frames of the reconstructed (main) segment, ``T_world_cam`` camera-to-world in metres,
+the world frame being the first keyframe's camera. posegraph.g2o holds that segment's keyframes (vertex ids
+= frame indices) with their optimised poses and every edge the solution used; its information matrices
+are converted to g2o's / GTSAM's convention (perturbation on the right of the measurement).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recon.config import ExportConfig
+from recon.evaluate import AteResult, ate, rpe
+from recon.fuse import MeshData
+from recon.io.atomic import atomic_write_text
+from recon.io.mesh import write_mesh
+from recon.io.report import write_json, write_report_html, write_trajectory_plot
+from recon.io.trajectory import Edge, PoseGraph, write_g2o, write_kitti, write_log, write_tum
+from recon.posegraph import information_left_to_right
+from recon.types import Trajectory
+
+__all__ = ["Evaluation", "evaluate_trajectory", "export_run", "write_report"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class Evaluation:
+    """ATE (metres, SE(3)-aligned) and RPE (translation metres, rotation degrees) against ground truth."""
+
+    ate: AteResult
+    metrics: dict[str, Any]
+
+
+def evaluate_trajectory(ground_truth: Trajectory | None, estimate: Trajectory, rpe_delta: int = 1) -> Evaluation | None:
+    """ATE / RPE of ``estimate`` against ``ground_truth`` (matched by timestamp), or None without ground truth."""
+    if ground_truth is None or len(ground_truth) == 0 or len(estimate) == 0:
+        return None
+    try:
+        a = ate(ground_truth, estimate)
+    except ValueError as exc:  # no timestamps in common
+        logger.warning("no ATE: %s", exc)
+        return None
+    metrics: dict[str, Any] = {
+        "ate": {"rmse_m": a.rmse, "mean_m": a.mean, "median_m": a.median, "max_m": a.max, "matched": a.matched}
+    }
+    try:
+        r = rpe(ground_truth, estimate, delta=rpe_delta)
+        metrics["rpe"] = {
+            "delta_frames": rpe_delta,
+            "trans_rmse_m": r.trans_rmse,
+            "trans_median_m": r.trans_median,
+            "rot_rmse_deg": r.rot_rmse,
+            "rot_median_deg": r.rot_median,
+            "pairs": r.count,
+        }
+    except ValueError as exc:  # fewer matched poses than the step
+        logger.info("no RPE: %s", exc)
+    return Evaluation(a, metrics)
+
+
+def export_run(
+    out_dir: Path,
+    mesh: MeshData,
+    trajectory: Trajectory,
+    frame_ids: np.ndarray,
+    graph: PoseGraph,
+    config: ExportConfig,
+    ground_truth: Trajectory | None = None,
+    evaluation: Evaluation | None = None,
+    loops: list[tuple[int, int]] | None = None,
+    title: str = "",
+) -> list[Path]:
+    """Write the run's final files into ``out_dir``; returns their paths.
+
+    trajectory: (M poses) of the reconstructed frames, ``frame_ids`` (M,) their ids for the .log.
+    graph: vertices and edges in recon's information convention (left perturbation; converted here).
+    loops: (a, b) index pairs into ``trajectory`` drawn on the plot. ValueError for an empty mesh.
+    """
+    paths = {name: out_dir / name for name in ("mesh.ply", "trajectory.tum", "trajectory.kitti", "trajectory.log")}
+    write_mesh(paths["mesh.ply"], mesh.vertices, mesh.triangles, mesh.colors)
+    for suffix, wanted in ((".glb", config.glb), (".obj", config.obj)):
+        if wanted:
+            paths[f"mesh{suffix}"] = out_dir / f"mesh{suffix}"
+            write_mesh(paths[f"mesh{suffix}"], mesh.vertices, mesh.triangles, mesh.colors)
+    write_tum(paths["trajectory.tum"], trajectory)
+    write_kitti(paths["trajectory.kitti"], trajectory)
+    write_log(paths["trajectory.log"], trajectory, frame_ids=frame_ids)
+    paths["posegraph.g2o"] = out_dir / "posegraph.g2o"
+    write_g2o(paths["posegraph.g2o"], _g2o_convention(graph))
+    if config.plot:
+        paths["trajectory.png"] = out_dir / "trajectory.png"
+        a = evaluation.ate if evaluation is not None else None
+        write_trajectory_plot(
+            paths["trajectory.png"],
+            trajectory,
+            ground_truth,
+            a.errors if a is not None else None,
+            error_index=a.est_index if a is not None else None,
+            alignment=a.alignment if a is not None else None,
+            loops=loops or [],
+            title=title,
+        )
+    return list(paths.values())
+
+
+def _g2o_convention(graph: PoseGraph) -> PoseGraph:
+    """The graph with each edge's information converted from a left to a right perturbation (g2o, GTSAM)."""
+    edges = [Edge(e.i, e.j, e.T_i_j, information_left_to_right(e.information, e.T_i_j)) for e in graph.edges]
+    return PoseGraph(graph.ids, graph.poses, edges, list(graph.fixed))
+
+
+def write_report(out_dir: Path, report: dict[str, Any], config_yaml: str, images: dict[str, Path]) -> list[Path]:
+    """config.yaml (the resolved configuration), report.json and report.html (images embedded) in ``out_dir``."""
+    config_path = out_dir / "config.yaml"
+    atomic_write_text(config_path, config_yaml)
+    json_path = write_json(out_dir / "report.json", report)
+    html_path = write_report_html(out_dir / "report.html", report, {k: v for k, v in images.items() if v.is_file()})
+    return [config_path, json_path, html_path]
