@@ -71,10 +71,10 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_cmd_eval)
 
-    p = sub.add_parser("demo", help="make a synthetic sequence and run the main job on it")
-    p.add_argument("--out", type=Path, default=None, help="folder for the sequence and results (default: a temp dir)")
+    p = sub.add_parser("demo", help="render a synthetic room and reconstruct it with recon run")
+    p.add_argument("--out", type=Path, default=None, help="folder for the sequence and the run (default: a temp dir)")
     p.add_argument("--frames", type=int, default=60)
-    p.add_argument("--method", default=None, help="pairwise method (default: the shipped learned model)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override")
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("train", help="train the pairwise model on raw sequences (no pose labels)")
@@ -105,6 +105,14 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true")
     _add_input_options(p)
     p.set_defaults(func=_cmd_convert)
+
+    p = sub.add_parser("export", help="export a finished run in other formats")
+    esub = p.add_subparsers(metavar="FORMAT")
+    e = esub.add_parser("mcap", help="RUN_DIR/results.mcap: poses, trajectories, images and mesh for Foxglove")
+    e.add_argument("run_dir", type=Path, metavar="RUN_DIR")
+    e.add_argument("--every", type=int, default=5, metavar="N", help="colour image of every N-th frame")
+    e.add_argument("--sequence", type=Path, default=None, help="the input sequence (default: the one the run read)")
+    e.set_defaults(func=_cmd_export_mcap)
 
     p = sub.add_parser("config", help="configuration tools")
     csub = p.add_subparsers(metavar="ACTION")
@@ -240,13 +248,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from recon.demo import run_demo
+    from recon.demo import demo_config, run_demo
 
-    with _progress("registering") as progress:
-        result = run_demo(args.out, n_frames=args.frames, method=args.method, progress=progress)
-    console.print(f"sequence: {result.sequence_dir}")
-    console.print(f"trajectory: {result.trajectory_path}")
-    console.print(f"ATE RMSE: {result.ate_rmse_m * 100:.2f} cm over {result.frames} frames ({result.method})")
+    config = demo_config(args.overrides)
+    with _stage_progress() as progress:
+        result = run_demo(args.out, n_frames=args.frames, config=config, progress=progress)
+    console.print(f"sequence: {result.sequence_dir}", highlight=False)
+    _print_run_summary(result.run)
     return 0
 
 
@@ -312,6 +320,16 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     fmt = output_format(args.dst)
     out = convert_sequence(sequence, args.dst, fmt, overwrite=args.overwrite)
     console.print(f"wrote {len(sequence)} frames as {fmt}: {out}")
+    return 0
+
+
+def _cmd_export_mcap(args: argparse.Namespace) -> int:
+    from recon.export_mcap import export_run_mcap
+
+    if args.every < 1:
+        raise ReconError(f"--every {args.every}: must be at least 1")
+    out = export_run_mcap(args.run_dir, sequence_path=args.sequence, image_every=args.every)
+    console.print(f"wrote {out}", highlight=False)
     return 0
 
 

@@ -9,8 +9,6 @@ the keyframes, the edges with their information matrices and quality scores, the
 an appearance descriptor per keyframe (for loop candidates) and, where tracked, each non-keyframe's pose
 relative to its keyframe.
 
-``chain_consecutive`` is the simplest odometry: every frame registered to the next and chained.
-
 Conventions (``recon.types``): poses are ``T_world_cam`` (camera-to-world, metres); an edge ``T_i_j`` maps
 points of camera j into camera i; information matrices are (6, 6), ordered (rotation, translation), for a
 perturbation on the left of the pose.
@@ -34,17 +32,15 @@ from recon.errors import ConfigError, InputError
 from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp, so3_log
 from recon.loops import appearance_descriptor, depth_overlap
 from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
-from recon.types import Frame, PairResult, Sequence, Trajectory
+from recon.types import Frame, PairResult, Sequence
 
 __all__ = [
-    "ChainResult",
     "EdgeEstimate",
     "FrameCache",
     "RefinedRegistration",
     "Refinement",
     "RegisterResult",
     "RegisteredEdge",
-    "chain_consecutive",
     "edge_information",
     "refine_pose",
     "register_sequence",
@@ -62,54 +58,7 @@ EDGE_ORIGINS = ("odometry", "skip", "bridge")
 """``odometry``: keyframes k-1, k; ``skip``: k-2, k; ``bridge``: a constant-velocity stand-in for a failed k-1, k."""
 
 
-# ----------------------------------------------------------------------------------------- simple chain
-
-
-@dataclass
-class ChainResult:
-    """Odometry chained from consecutive pairwise registrations.
-
-    trajectory: ``T_world_cam`` per frame, the first frame at the identity.
-    edges: the PairResult of (i, i+1) for every i, ``T_a_b`` = T_i_{i+1}.
-    bridged: indices i whose pair failed and was bridged with the previous relative motion.
-    """
-
-    trajectory: Trajectory
-    edges: list[PairResult]
-    bridged: list[int] = field(default_factory=list)
-
-
-def chain_consecutive(
-    sequence: Sequence, method: PairwiseMethod, progress: Callable[[int, int], None] | None = None
-) -> ChainResult:
-    """Register every frame to the next and chain: ``T_world_{i+1} = T_world_i @ T_i_{i+1}``.
-
-    A failed pair is bridged with the last successful relative motion (constant velocity) and listed
-    in ``bridged``, so one bad frame never stops the sequence.
-    """
-    n = len(sequence)
-    poses = np.repeat(np.eye(4)[None], n, axis=0)
-    edges: list[PairResult] = []
-    bridged: list[int] = []
-    last_motion = np.eye(4)
-    previous = sequence[0] if n else None
-    for i in range(n - 1):
-        current = sequence[i + 1]
-        result = method.register(previous, current)
-        if result.success:
-            last_motion = result.T_a_b
-        else:
-            logger.warning("pair %d-%d failed (%s): bridged with constant velocity", i, i + 1, result.reason)
-            bridged.append(i)
-        edges.append(result)
-        poses[i + 1] = poses[i] @ last_motion
-        previous = current
-        if progress is not None:
-            progress(i + 1, n - 1)
-    return ChainResult(Trajectory(sequence.timestamps, poses), edges, bridged)
-
-
-# ------------------------------------------------------------------------------------------ frame cache
+# ------------------------------------------------------------------------------------------------ frames
 
 
 class FrameCache:
