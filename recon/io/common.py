@@ -423,3 +423,17 @@ def atomic_write_png(path: Path, image: np.ndarray) -> None:
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     atomic_write_bytes(path, encoded.tobytes())
+
+
+def positive_seconds(options: dict[str, Any], key: str, default: float) -> float:
+    """The option ``key`` as a positive number of seconds; ``default`` when absent or empty."""
+    value = options.get(key)
+    if value is None or value == "":
+        return default
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}={value!r}: expected a number of seconds") from None
+    if not number > 0:
+        raise ConfigError(f"{key}={value!r}: must be positive")
+    return number

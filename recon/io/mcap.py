@@ -52,6 +52,7 @@ from recon.io.common import (
     check_options,
     intrinsics_from_matrix,
     natural_sorted,
+    positive_seconds,
     resolve_depth_scale,
     resolve_intrinsics,
 )
@@ -386,7 +387,7 @@ class _SequenceBuilder:
         """(colour rows, depth rows) of the pairs: by stamp, one to one, closest first, within max_dt."""
         from recon.io.tum import associate
 
-        max_dt = _positive(self.options, "max_dt", 0.02)
+        max_dt = positive_seconds(self.options, "max_dt", 0.02)
         pairs = associate(color_times, depth_times, max_dt)
         if len(pairs) == 0:
             raise InputError(self.path, _never_pair(color.name, color_times, depth.name, depth_times, max_dt))
@@ -470,8 +471,8 @@ class _SequenceBuilder:
             timestamps,
             pose_frame,
             world_frame,
-            _positive(self.options, "gt_tolerance", 0.02),
-            _positive(self.options, "gt_max_gap", 0.1),
+            positive_seconds(self.options, "gt_tolerance", 0.02),
+            positive_seconds(self.options, "gt_max_gap", 0.1),
             self.path,
         )
         index = np.flatnonzero(valid)
@@ -528,19 +529,6 @@ def _never_pair(color: str, color_times: np.ndarray, depth: str, depth_times: np
         f"colour {color} ({len(color_times)} images) and depth {depth} ({len(depth_times)} images) never pair "
         f"within max_dt={max_dt:g} s (closest stamps {float(gaps.min()):.3g} s apart)"
     )
-
-
-def _positive(options: dict[str, Any], key: str, default: float) -> float:
-    value = options.get(key)
-    if value is None or value == "":
-        return default
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{key}={value!r}: expected a number of seconds") from None
-    if not number > 0:
-        raise ConfigError(f"{key}={value!r}: must be positive")
-    return number
 
 
 def _probe(sequence: Sequence, path: Path) -> None:

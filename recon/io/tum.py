@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from recon.errors import ConfigError, InputError
+from recon.errors import InputError
 from recon.geometry import interpolate_poses, matrix_to_quaternion, quaternion_to_matrix
 from recon.io.atomic import atomic_write_text
 from recon.io.common import (
@@ -42,6 +42,7 @@ from recon.io.common import (
     atomic_write_png,
     check_monotonic,
     check_options,
+    positive_seconds,
     probe_first_frame,
     read_rows,
     read_table,
@@ -82,7 +83,7 @@ class TumReader:
         """Open a TUM folder lazily; see the module docstring for the options."""
         check_options(self.name, options, _OPTIONS)
         folder = Path(path)
-        max_dt = _positive(options, "max_dt", 0.02)
+        max_dt = positive_seconds(options, "max_dt", 0.02)
         scale = resolve_depth_scale(options.get("depth_scale"), DEPTH_SCALE)
 
         colors = _read_image_list(folder / "rgb.txt")
@@ -120,8 +121,8 @@ class TumReader:
             ground_truth, gt_index = _ground_truth(
                 gt_path,
                 timestamps,
-                _positive(options, "gt_tolerance", 0.02),
-                _positive(options, "gt_max_gap", 0.1),
+                positive_seconds(options, "gt_tolerance", 0.02),
+                positive_seconds(options, "gt_max_gap", 0.1),
             )
         return Sequence(
             name=folder.name,
@@ -137,19 +138,6 @@ class TumReader:
 
 
 READER = TumReader()
-
-
-def _positive(options: dict[str, Any], key: str, default: float) -> float:
-    value = options.get(key)
-    if value is None:
-        return default
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{key}={value!r}: expected a number of seconds") from None
-    if not number > 0:
-        raise ConfigError(f"{key}={value!r}: must be positive")
-    return number
 
 
 # --------------------------------------------------------------------------------------------- reading
