@@ -6,7 +6,6 @@ metres; the returned ``T_a_b`` (..., 4, 4) float64 maps points of b into a: x_a 
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 _EPS = 1e-12
@@ -100,27 +99,3 @@ def randomized_procrustes(
         err = torch.where(sw.sum(-1) > 0, err, torch.full_like(err, float("inf")))
         best = err.argmin(1)
     return candidates[torch.arange(B, device=x_a.device), best]
-
-
-def weighted_information(
-    x_a: np.ndarray, x_b: np.ndarray, w: np.ndarray, T_a_b: np.ndarray, min_sigma: float = 0.002
-) -> tuple[np.ndarray, float]:
-    """(6, 6) information of ``T_a_b``, ordered (rotation, translation), and the residual sigma (m).
-
-    For a left perturbation exp(xi) T_a_b the residual x_a - T x_b of correspondence i has Jacobian
-    J_i = [[q_i]x, -I] with q_i = T x_b_i (camera a); information = sum_i w_i J_i^T J_i / sigma^2,
-    sigma^2 the weighted per-axis mean squared residual, floored at ``min_sigma`` so that a few exact
-    fits do not claim certainty. x_a, x_b: (K, 3), w: (K,).
-    """
-    q = x_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
-    r2 = np.sum((x_a - q) ** 2, axis=1)
-    w_sum = float(np.sum(w))
-    if w_sum <= 0:
-        return np.zeros((6, 6)), float("inf")
-    sigma = max(float(np.sqrt(np.sum(w * r2) / (3.0 * w_sum))), min_sigma)
-    qx = np.zeros((len(q), 3, 3))
-    qx[:, 0, 1], qx[:, 0, 2], qx[:, 1, 2] = -q[:, 2], q[:, 1], -q[:, 0]
-    qx[:, 1, 0], qx[:, 2, 0], qx[:, 2, 1] = q[:, 2], -q[:, 1], q[:, 0]
-    J = np.concatenate([qx, -np.broadcast_to(np.eye(3), qx.shape)], axis=2)  # (K, 3, 6)
-    info = np.einsum("k,kij,kil->jl", w, J, J)
-    return info / sigma**2, sigma

@@ -169,29 +169,31 @@ def correspondence_information(
     points_a: np.ndarray,
     points_b: np.ndarray,
     T_a_b: np.ndarray,
+    weights: np.ndarray | None = None,
     min_sigma: float = 0.002,
 ) -> tuple[np.ndarray, float]:
-    """Information matrix of ``T_a_b`` from point-to-point correspondences, and the residual sigma.
+    """Information matrix of ``T_a_b`` from (weighted) point-to-point correspondences, and the residual sigma.
 
-    points_a, points_b: (N, 3) corresponding points in cameras a and b, metres. With a left
-    perturbation ``exp(xi) T_a_b``, xi = (rotation, translation), the residual ``p_a - T_a_b p_b``
-    of each correspondence has Jacobian ``[-[q]x, I]`` with ``q = T_a_b p_b`` (camera a). Returns
-    ``J^T J / sigma^2`` (6, 6), ordered (rotation, translation), where sigma (metres) is the per-axis
-    RMS residual, floored at ``min_sigma`` so that a handful of exact fits does not claim certainty.
+    points_a, points_b: (N, 3) corresponding points in cameras a and b, metres; weights: (N,) >= 0 or None
+    (all 1). With a left perturbation ``exp(xi) T_a_b``, xi = (rotation, translation), the residual
+    ``p_a - T_a_b p_b`` of each correspondence has Jacobian ``[-[q]x, I]`` with ``q = T_a_b p_b`` (camera a).
+    Returns ``sum_k w_k J_k^T J_k / sigma^2`` (6, 6), ordered (rotation, translation), where sigma (metres) is
+    the weighted per-axis RMS residual, floored at ``min_sigma`` so that a handful of exact fits does not claim
+    certainty. No correspondences (or all weights 0): zeros and an infinite sigma.
     """
     q = transform_points(T_a_b, np.asarray(points_b, dtype=np.float64))
     residual = np.asarray(points_a, dtype=np.float64) - q
-    n = len(q)
-    if n == 0:
+    w = np.ones(len(q)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w_sum = float(w.sum())
+    if len(q) == 0 or w_sum <= 0:
         return np.zeros((6, 6)), float("inf")
-    sigma = max(float(np.sqrt(np.mean(np.sum(residual**2, axis=1)) / 3.0)), min_sigma)
-    # Sum of J_k^T J_k with J_k = [-[q_k]x, I]: closed form in the sums of q and q q^T.
+    sigma = max(float(np.sqrt(np.sum(w * np.sum(residual**2, axis=1)) / (3.0 * w_sum))), min_sigma)
+    # Sum of w_k J_k^T J_k with J_k = [-[q_k]x, I]: closed form in the weighted sums of q and q q^T.
     info = np.zeros((6, 6))
-    sum_q = q.sum(axis=0)
-    qq = q.T @ q  # sum of [q]x^T [q]x = sum(|q|^2 I - q q^T)
-    skew_sq = np.trace(qq) * np.eye(3) - qq
-    info[:3, :3] = skew_sq
-    info[:3, 3:] = skew(sum_q)  # sum of (-[q]x)^T I = [q]x
+    sum_q = w @ q
+    qq = (q * w[:, None]).T @ q  # sum of w [q]x^T [q]x = sum w (|q|^2 I - q q^T)
+    info[:3, :3] = np.trace(qq) * np.eye(3) - qq
+    info[:3, 3:] = skew(sum_q)  # sum of w (-[q]x)^T I = w [q]x
     info[3:, :3] = skew(sum_q).T
-    info[3:, 3:] = n * np.eye(3)
+    info[3:, 3:] = w_sum * np.eye(3)
     return info / sigma**2, sigma

@@ -24,8 +24,8 @@ from recon.errors import CheckpointError
 from recon.io.checkpoint import load_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel, model_from_checkpoint
 from recon.model.inputs import resize_frame, to_batch
-from recon.model.procrustes import transform, weighted_information
-from recon.pairwise.base import PairwiseMethodBase, register_method
+from recon.model.procrustes import transform
+from recon.pairwise.base import PairwiseMethodBase, correspondence_information, register_method
 from recon.types import Frame, PairResult
 
 logger = logging.getLogger(__name__)
@@ -148,7 +148,7 @@ class LearnedRegistration(PairwiseMethodBase):
         pa, pb, w = pa[keep], pb[keep], w[keep]
         residual = np.linalg.norm(pa - transform(torch.from_numpy(T), torch.from_numpy(pb)).numpy(), axis=1)
         confidence = float(np.sum(w * (residual < c.inlier_threshold)) / np.sum(w))
-        information, _ = weighted_information(pa, pb, w, T)
+        information, _ = correspondence_information(pa, pb, T, weights=w)
         return PairResult(
             T_a_b=T,
             success=True,

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from recon.geometry import make_pose, so3_exp
-from recon.model.procrustes import randomized_procrustes, transform, weighted_information, weighted_procrustes
+from recon.model.procrustes import randomized_procrustes, transform, weighted_procrustes
 
 
 def _pose(seed: int) -> torch.Tensor:
@@ -60,14 +60,3 @@ def test_randomized_subsets_survive_40_percent_outliers() -> None:
     err = lambda E: float(torch.linalg.norm(E[:3, 3] - T[:3, 3]))  # noqa: E731
     assert err(plain) > 0.1  # the plain fit is pulled off by the outliers
     assert err(robust) < 0.05
-
-
-def test_information_is_symmetric_positive_definite() -> None:
-    T = _pose(4).numpy()
-    rng = np.random.default_rng(0)
-    x_b = rng.normal(size=(100, 3)) + [0, 0, 2]
-    x_a = x_b @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.01, size=(100, 3))
-    info, sigma = weighted_information(x_a, x_b, np.ones(100), T)
-    assert np.allclose(info, info.T)
-    assert np.all(np.linalg.eigvalsh(info) > 0)
-    assert 0.005 < sigma < 0.02

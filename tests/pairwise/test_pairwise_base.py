@@ -119,3 +119,19 @@ def test_correspondence_information_is_jtj_of_a_left_perturbation() -> None:
     np.testing.assert_allclose(info, J.T @ J / sigma**2, rtol=1e-4, atol=1e-2)
     np.testing.assert_allclose(info, info.T)
     assert np.all(np.linalg.eigvalsh(info) > 0)
+
+
+def test_weighted_information_counts_each_correspondence_by_its_weight() -> None:
+    rng = np.random.default_rng(2)
+    T = _random_pose(rng)
+    points_b = rng.normal(size=(30, 3)) + [0, 0, 2]
+    points_a = transform_points(T, points_b) + rng.normal(scale=0.01, size=(30, 3))
+    weights = rng.integers(0, 3, size=30).astype(float)
+    # Weight w is the same as the correspondence repeated w times.
+    repeated = np.repeat(np.arange(30), weights.astype(int))
+    weighted, sigma_w = correspondence_information(points_a, points_b, T, weights=weights)
+    plain, sigma_p = correspondence_information(points_a[repeated], points_b[repeated], T)
+    np.testing.assert_allclose(weighted, plain, rtol=1e-9)
+    assert sigma_w == pytest.approx(sigma_p)
+    zero, sigma0 = correspondence_information(points_a, points_b, T, weights=np.zeros(30))
+    assert not zero.any() and sigma0 == float("inf")
