@@ -392,3 +392,21 @@ def test_a_sequence_where_no_pair_registers_fails_with_one_line(tmp_path: Path) 
         run_pipeline(sequence, tmp_path / "run", config(*REPRODUCIBLE))
     assert "tracking never held" in str(info.value) and "\n" not in str(info.value)
     assert RunDir(tmp_path / "run").read_state()["stages"].keys() >= {"register", "loops"}  # finished stages kept
+
+
+def test_run_on_an_mcap_gives_the_trajectory_of_the_folder(tmp_path: Path, shared_data: Path) -> None:
+    """The same frames as a 7-Scenes-style folder and as a ROS 2 MCAP reconstruct identically."""
+    from recon.io import open_sequence
+    from recon.io.convert import convert_sequence
+
+    folder = open_sequence(shared_data / "sun3d-studyroom" / "fragment-2-rgbd-frames").select(range(20))
+    recording = convert_sequence(folder, tmp_path / "fragment-2.mcap", "mcap")  # millimetre depth: lossless
+    deterministic = config("train.steps=0", "register.refine=false", "fuse.voxel_size=0.04")
+    from_folder = run_pipeline(folder, tmp_path / "run-folder", deterministic)
+    from_mcap = run_pipeline(recording, tmp_path / "run-mcap", deterministic)
+    a, b = read_tum(tmp_path / "run-folder" / "trajectory.tum"), read_tum(tmp_path / "run-mcap" / "trajectory.tum")
+    np.testing.assert_allclose(b.timestamps, a.timestamps, atol=1e-6)  # MCAP stores whole nanoseconds
+    # Same frames, same deterministic config: equal up to the nanosecond rounding of the timestamps, which
+    # only enters through the interpolation of the frames between keyframes.
+    np.testing.assert_allclose(b.poses, a.poses, rtol=0, atol=1e-8)
+    assert from_mcap.report["frames"] == from_folder.report["frames"] == 20
