@@ -409,4 +409,4 @@ def test_run_on_an_mcap_gives_the_trajectory_of_the_folder(tmp_path: Path, share
     # Same frames, same deterministic config: equal up to the nanosecond rounding of the timestamps, which
     # only enters through the interpolation of the frames between keyframes.
     np.testing.assert_allclose(b.poses, a.poses, rtol=0, atol=1e-8)
-    assert from_mcap.report["frames"] == from_folder.report["frames"] == 20
+    assert from_mcap.report["summary"]["frames"] == from_folder.report["summary"]["frames"] == 20
