@@ -338,6 +338,11 @@ class ExportConfig:
     """Write trajectory.png (top view; estimate vs ground truth where present, coloured by error)."""
     rpe_delta: int = 1
     """RPE step in frames for report.json."""
+    mcap: bool = False
+    """Also write results.mcap: poses on /tf, trajectories, images, calibration and mesh as Foxglove messages
+    (``recon.io.mcap_results``; needs the mcap extra)."""
+    mcap_image_every: int = 5
+    """results.mcap: the colour image (and calibration) of every n-th reconstructed frame."""
 
 
 @dataclass

@@ -545,6 +545,14 @@ class _Run:
             loops=loop_pairs,
             title=self.sequence.name,
         )
+        if self.config.export.mcap:
+            from recon.export_mcap import MCAP_NAME, export_sequence_mcap
+
+            ids = np.asarray(self.sequence.frame_ids)[frames]
+            mesh_arrays = (mesh.vertices, mesh.triangles, mesh.colors)
+            every = self.config.export.mcap_image_every
+            path = self.rundir.path / MCAP_NAME
+            paths.append(export_sequence_mcap(path, self.sequence, trajectory, frames, mesh_arrays, ids, every))
         return {"files": [p.name for p in paths], "metrics": evaluation.metrics if evaluation else {}}
 
     def _save_export(self, result: dict[str, Any]) -> list[Path]:
