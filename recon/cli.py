@@ -55,6 +55,15 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_config_options(p)
     p.set_defaults(func=_cmd_run)
 
+    p = sub.add_parser("batch", help="run the pipeline on many sequences on Dask (local cluster by default)")
+    p.add_argument("spec", help="a YAML spec listing sequences, or a glob of sequence paths")
+    p.add_argument("--out", type=Path, required=True, help="one run directory per sequence, plus the summaries")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="an existing Dask scheduler")
+    p.add_argument("--workers", type=int, default=None, help="local cluster workers (default: sized to the cores)")
+    p.add_argument("--threads", type=int, default=None, help="compute threads per worker (default 1)")
+    p.add_argument("--retries", type=int, default=1, help="extra attempts for a failed sequence")
+    p.set_defaults(func=_cmd_batch)
+
     p = sub.add_parser("info", help="describe a sequence: format, frames, intrinsics, depth, ground truth")
     p.add_argument("path", type=Path)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -204,6 +213,25 @@ def _print_run_summary(result: Any) -> None:  # recon.pipeline.RunResult
     for name in ("mesh.ply", "trajectory.tum", "report.html"):
         if name in result.outputs:
             console.print(f"{name}: {result.outputs[name]}", highlight=False)
+
+
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from recon.batch import run_batch
+
+    with _progress("sequences") as progress:
+        summary = run_batch(
+            args.spec,
+            args.out,
+            scheduler=args.scheduler,
+            workers=args.workers,
+            threads_per_worker=args.threads,
+            retries=args.retries,
+            progress=progress,
+        )
+    for row in summary.failed:
+        err_console.print(f"failed: {row.name}: {row.error}", highlight=False, soft_wrap=True)
+    console.print(f"{len(summary.ok)} ok, {len(summary.failed)} failed: {summary.paths['md']}", highlight=False)
+    return 0 if summary.all_ok else 1
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
