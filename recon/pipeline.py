@@ -272,7 +272,7 @@ class _Run:
                 self._save_train,
                 lambda: self._load_meta_result("train"),
                 extra=self._train_extra,
-                skip=lambda: config.train.steps <= 0,
+                skip=lambda: self._train_skip_reason() is not None,
             ),
             "register": _Stage(
                 ("register", "model", "loops"),
@@ -413,7 +413,7 @@ class _Run:
         reg = self.config.register
         if reg.method != "learned":
             return "none", None
-        if self.config.train.steps > 0:
+        if self._train_skip_reason() is None:
             return "adapted", Path(self.get("train").model_path)
         if reg.checkpoint == "random-init":
             return "random-init", None
@@ -652,9 +652,20 @@ class _Run:
         reg = self.config.register
         return f"{reg.method}+refine" if reg.refine else reg.method
 
-    def _train_report(self) -> dict[str, Any]:
+    def _train_skip_reason(self) -> str | None:
+        """Why the train stage does not run, or None. A sequence too short for one training pair is still
+        reconstructed, with the model as shipped."""
         if self.config.train.steps <= 0:
-            return {"skipped": True, "reason": "train.steps=0"}
+            return "train.steps=0"
+        if len(self.sequence) <= self.config.train.frame_gap:
+            gap = self.config.train.frame_gap
+            return f"{len(self.sequence)} frames: too short for training pairs {gap} frames apart"
+        return None
+
+    def _train_report(self) -> dict[str, Any]:
+        reason = self._train_skip_reason()
+        if reason is not None:
+            return {"skipped": True, "reason": reason}
         result = self.get("train")
         return {
             "steps": result.steps,

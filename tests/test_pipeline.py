@@ -410,3 +410,11 @@ def test_run_on_an_mcap_gives_the_trajectory_of_the_folder(tmp_path: Path, share
     # only enters through the interpolation of the frames between keyframes.
     np.testing.assert_allclose(b.poses, a.poses, rtol=0, atol=1e-8)
     assert from_mcap.report["summary"]["frames"] == from_folder.report["summary"]["frames"] == 20
+
+
+def test_a_sequence_shorter_than_the_training_gap_is_reconstructed_untrained(tmp_path: Path) -> None:
+    folder = write_synthetic(tmp_path / "short", SyntheticConfig(n_frames=12, width=160, height=120))
+    result = run_pipeline(folder, tmp_path / "run", config("train.steps=5", "register.method=sift-refit"))
+    assert result.stage("train").status == "skipped"
+    assert "too short" in result.report["train"]["reason"]
+    assert result.ate_rmse_m is not None and result.ate_rmse_m < 0.02
