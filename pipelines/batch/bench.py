@@ -38,7 +38,8 @@ from recon.batch import BatchSpec, SequenceSpec, plan_local_cluster, report_metr
 from recon.io.report import read_json, write_json
 from recon.synthetic import SyntheticConfig, write_synthetic
 
-DEFAULT_OVERRIDES = ["train.steps=0", "register.method=sift-refit"]
+DEFAULT_OVERRIDES = ["train.steps=0"]
+"""The default ``recon run`` pipeline (learned pairs + refinement, loops, pose graph, TSDF) without the train stage."""
 """The shipped weights are not retrained; SIFT + refit registration (the baseline to beat) keeps a run short."""
 
 
