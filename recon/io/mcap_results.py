@@ -33,7 +33,7 @@ from recon.errors import ReconError
 from recon.geometry import matrix_to_quaternion
 from recon.io.atomic import atomic_path
 from recon.io.mcap_messages import split_seconds
-from recon.io.mcap_write import WORLD_FRAME, _compression, depth_to_millimetres
+from recon.io.mcap_write import WORLD_FRAME, checked_times, chunk_compression, depth_to_millimetres
 from recon.types import Intrinsics, Trajectory
 
 __all__ = [
@@ -105,11 +105,7 @@ def write_results_mcap(
         raise ReconError("writing an MCAP of results needs the mcap extra: pip install 'recon[mcap]'") from None
 
     path = Path(path)
-    times = np.asarray(estimate.timestamps, dtype=np.float64)
-    if len(times) == 0:
-        raise ValueError("no poses to write")
-    if not np.isfinite(times).all() or times[0] < 0 or np.any(np.diff(times) <= 0):
-        raise ValueError("estimate timestamps must be finite, non-negative and strictly increasing")
+    times = checked_times(estimate.timestamps, "estimate")
     if image_every < 1:
         raise ValueError(f"image_every must be >= 1, got {image_every}")
     ids = np.arange(len(times)) if frame_ids is None else np.asarray(frame_ids, dtype=np.int64)
@@ -120,7 +116,7 @@ def write_results_mcap(
     start = _ns(min(times[0], first_frame[0])) if first_frame is not None else _ns(times[0])
     counts: dict[str, int] = {}
     with atomic_path(path) as temp, open(temp, "wb") as stream:
-        writer = Writer(stream, compression=_compression())
+        writer = Writer(stream, compression=chunk_compression())
 
         def write(topic: str, message: Any, log_time: int, sequence: int = 0) -> None:
             writer.write_message(topic, message, log_time=log_time, publish_time=log_time, sequence=sequence)

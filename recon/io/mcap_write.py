@@ -46,14 +46,10 @@ def write_mcap(sequence: Sequence, path: Path) -> Path:
     from mcap_ros2.writer import Writer
 
     path = Path(path)
-    timestamps = np.asarray(sequence.timestamps, dtype=np.float64)
-    if len(timestamps) == 0:
-        raise ValueError("no frames to write")
-    if not np.isfinite(timestamps).all() or timestamps[0] < 0 or np.any(np.diff(timestamps) <= 0):
-        raise ValueError("timestamps must be finite, non-negative and strictly increasing")
+    timestamps = checked_times(sequence.timestamps, "frames")
     poses = _poses_by_frame(sequence)
     with atomic_path(path) as temp, open(temp, "wb") as stream:
-        writer = Writer(stream, compression=_compression())
+        writer = Writer(stream, compression=chunk_compression())
         schemas = _register_schemas(writer)
         writer.add_metadata("recon", _metadata(sequence))
         info = _camera_info(sequence.intrinsics)
@@ -89,7 +85,7 @@ def depth_to_millimetres(depth: np.ndarray) -> tuple[np.ndarray, int]:
     return raw.astype(np.uint16), int(bad.sum())
 
 
-def _compression() -> Any:
+def chunk_compression() -> Any:
     from mcap.writer import CompressionType
 
     try:
@@ -182,3 +178,16 @@ def _tf_message(T_world_cam: np.ndarray, header: dict[str, Any]) -> dict[str, An
     }
     stamped = {"header": {**header, "frame_id": WORLD_FRAME}, "child_frame_id": CAMERA_FRAME, "transform": transform}
     return {"transforms": [stamped]}
+
+
+def checked_times(timestamps: np.ndarray, what: str) -> np.ndarray:
+    """(N,) float64 seconds, checked: MCAP log times are unsigned nanoseconds, and messages go in time order.
+
+    Raises ValueError for no timestamps, or ones that are not finite, negative or not strictly increasing.
+    """
+    times = np.asarray(timestamps, dtype=np.float64)
+    if len(times) == 0:
+        raise ValueError(f"no {what} to write")
+    if not np.isfinite(times).all() or times[0] < 0 or np.any(np.diff(times) <= 0):
+        raise ValueError(f"{what} timestamps must be finite, non-negative and strictly increasing")
+    return times
