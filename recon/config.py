@@ -93,6 +93,11 @@ class ModelConfig:
     subsets_test: int = 100
     subset_size_train: int = 80
     subset_size_test: int = 80
+    refit_threshold_train: float = 0.0
+    refit_threshold_test: float = 0.1
+    """After the randomized optimisation, refit on the correspondences within this many metres of the chosen
+    pose, then within half and a quarter of it; 0 = off, the paper (``recon.model.procrustes.refit_inliers``).
+    Measured on held-out pairs (shipped weights): t@5cm SUN3D fragment-2 86.7 -> 100, 7-Scenes 83.3 -> 96.7."""
     subset_selection: str = "distance"
     """How the best subset fit is chosen: ``squared`` (the paper's Eq. 4: weighted squared residual over
     all k) or ``distance`` (weighted mean distance; robust to gross outliers, see procrustes.py)."""
@@ -284,7 +289,9 @@ class RegisterConfig:
     refine: bool = True
     """Refine each pairwise pose with Open3D tensor RGB-D odometry initialised from it."""
     refine_method: str = "hybrid"
-    """``point-to-plane`` or ``hybrid`` (depth + intensity)."""
+    """Refinement stages joined by ``+``, run in order, each from the previous pose: RGB-D odometry
+    ``point-to-plane`` or ``hybrid`` (depth + intensity), multi-scale ICP ``icp`` (point-to-plane) or
+    ``colored-icp``; e.g. ``point-to-plane+colored-icp``."""
     refine_width: int = 320
     """Image width for refinement (320: half of 640 x 480, 2-4x faster than full size and as accurate here);
     narrower images are used as they are. Depth is subsampled, colour area-averaged."""
@@ -298,6 +305,21 @@ class RegisterConfig:
     """... and it moves the initial pose by at most this many metres ..."""
     refine_max_rotation_deg: float = 5.0
     """... and at most this many degrees."""
+    refine_guess_max_translation: float = 0.3
+    """Where the base method's pose fails (its refinement rejected, or the geometric check), the motion guess
+    (constant velocity; the identity at a segment's start) is refined instead and may move this many metres
+    (the geometric check then judges the result) ..."""
+    refine_guess_max_rotation_deg: float = 20.0
+    """... and this many degrees."""
+    refine_icp_voxels: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.01])
+    """``icp`` / ``colored-icp`` stages: voxel sizes in metres of the clouds, coarsest first (the clouds are
+    back-projected from depth at ``refine_width``)."""
+    refine_icp_iterations: list[int] = field(default_factory=lambda: [30, 20, 14])
+    """ICP iterations per voxel size (the last repeats for extra sizes)."""
+    refine_icp_distance: float = 1.5
+    """ICP correspondence distance as a multiple of the voxel size."""
+    refine_icp_lambda_geometric: float = 0.968
+    """``colored-icp``: weight of the geometric term against the photometric one (Open3D's default)."""
     min_overlap: float = 0.3
     """Geometric check of every edge: fraction of frame b's depth that agrees with frame a's under the pose
     (``recon.loops.depth_overlap`` with the ``loops`` tolerances); below it the pair counts as failed."""

@@ -55,6 +55,9 @@ BASELINE_ROWS: list[Row] = [
 LEARNED_ROWS: list[Row] = [
     ("learned (shipped)", "learned", {}),
     ("learned (untrained)", "learned", {"random_init": True}),
+    # The paper's inference as written: the best subset's fit, no inlier refit (our default refits).
+    ("learned (shipped): no inlier refit", "learned", {"refit_threshold_test": 0.0}),
+    ("learned (untrained): no inlier refit", "learned", {"random_init": True, "refit_threshold_test": 0.0}),
     ("learned: no ratio test (inference)", "learned", {"ratio_test_test": False}),
     ("learned: no randomized optimisation (inference)", "learned", {"randomized_test": False}),
     # The accuracy cost of the coarse-to-fine speed-up: the same weights with exact dense matching.

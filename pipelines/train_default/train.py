@@ -30,6 +30,7 @@ def main() -> int:
     parser.add_argument("--out", type=Path, required=True, help="checkpoint folder (keep it outside the repo)")
     parser.add_argument("--data", type=Path, default=DATA)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--init", type=Path, help="start from these weights (a model.pt), not random init")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
@@ -49,7 +50,14 @@ def main() -> int:
             flush=True,
         )
 
-    result = train(sequences, config, args.out, val_sequences=[kitchen.select(range(800, 1000))], progress=report)
+    result = train(
+        sequences,
+        config,
+        args.out,
+        val_sequences=[kitchen.select(range(800, 1000))],
+        progress=report,
+        init_checkpoint=args.init,
+    )
     print(result, flush=True)
     return 0
 

@@ -17,7 +17,7 @@ from recon.config import ModelConfig
 from recon.errors import CheckpointError
 from recon.model.correspondence import Correspondences, find_correspondences
 from recon.model.encoder import Encoder
-from recon.model.procrustes import randomized_procrustes, weighted_residual
+from recon.model.procrustes import randomized_procrustes, refit_inliers, weighted_residual
 
 logger = logging.getLogger(__name__)
 
@@ -125,6 +125,9 @@ class RegistrationModel(nn.Module):
             generator=generator,
             selection=c.subset_selection,
         )
+        refit_threshold = c.refit_threshold_test if test else c.refit_threshold_train
+        if refit_threshold > 0:
+            T_a_b = refit_inliers(T_a_b, pa, pb, corr.weight, refit_threshold)
         residual = weighted_residual(T_a_b, pa, pb, corr.weight)
         return RegistrationOutput(T_a_b, corr, pa, pb, xyz_a, xyz_b, valid_a, valid_b, residual)
 

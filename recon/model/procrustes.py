@@ -99,3 +99,35 @@ def randomized_procrustes(
         err = torch.where(sw.sum(-1) > 0, err, torch.full_like(err, float("inf")))
         best = err.argmin(1)
     return candidates[torch.arange(B, device=x_a.device), best]
+
+
+def refit_inliers(
+    T_a_b: torch.Tensor,
+    x_a: torch.Tensor,
+    x_b: torch.Tensor,
+    w: torch.Tensor,
+    threshold: float,
+    iterations: int = 3,
+    min_inliers: int = 6,
+) -> torch.Tensor:
+    """Refit ``T_a_b`` (B, 4, 4) float64 by weighted Procrustes on the correspondences it explains.
+
+    x_a, x_b: (B, K, 3) metres; w: (B, K). Iteration i keeps the correspondences whose residual
+    |x_a - T x_b| is under ``threshold / 2**i`` metres and fits all of them (weights unchanged): the
+    first pass catches the inliers of a roughly right pose, the later ones drop the borderline
+    outliers. A batch element with fewer than ``min_inliers`` keeps its pose. The inlier choice is not
+    differentiable; the refit is.
+
+    Not in the paper, whose pose is the best subset's fit (80 of the k = 400 correspondences). The
+    same step on SIFT + RANSAC (least squares on RANSAC's inliers) is what makes that baseline strong;
+    measured in pipelines/pairwise/README.md.
+    """
+    T_a_b = T_a_b.double()
+    for i in range(iterations):
+        with torch.no_grad():
+            r = (x_a.double() - transform(T_a_b, x_b.double())).norm(dim=-1)
+            inlier = (r < threshold / 2**i) & (w > 0)
+            enough = inlier.sum(-1) >= min_inliers
+        refit = weighted_procrustes(x_a, x_b, w * inlier.to(w.dtype))
+        T_a_b = torch.where(enough[:, None, None], refit, T_a_b)
+    return T_a_b

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from recon.geometry import make_pose, so3_exp
-from recon.model.procrustes import randomized_procrustes, transform, weighted_procrustes
+from recon.model.procrustes import randomized_procrustes, refit_inliers, transform, weighted_procrustes
 
 
 def _pose(seed: int) -> torch.Tensor:
@@ -60,3 +60,32 @@ def test_randomized_subsets_survive_40_percent_outliers() -> None:
     err = lambda E: float(torch.linalg.norm(E[:3, 3] - T[:3, 3]))  # noqa: E731
     assert err(plain) > 0.1  # the plain fit is pulled off by the outliers
     assert err(robust) < 0.05
+
+
+def _noisy_with_outliers(seed: int, k: int = 400, noise: float = 0.005, outliers: float = 0.4):
+    gen = torch.Generator().manual_seed(seed)
+    T = _pose(seed)
+    x_b = torch.randn(1, k, 3, generator=gen, dtype=torch.float64) + torch.tensor([0, 0, 3.0], dtype=torch.float64)
+    x_a = transform(T, x_b) + noise * torch.randn(1, k, 3, generator=gen, dtype=torch.float64)
+    bad = torch.randperm(k, generator=gen)[: int(outliers * k)]
+    x_a[0, bad] = torch.randn(len(bad), 3, generator=gen, dtype=torch.float64) * 2.0
+    return T, x_a, x_b, gen
+
+
+def test_inlier_refit_beats_the_best_subset_fit() -> None:
+    T, x_a, x_b, gen = _noisy_with_outliers(4)
+    w = torch.ones(1, x_a.shape[1], dtype=torch.float64)
+    subset = randomized_procrustes(x_a, x_b, w, subsets=100, subset_size=8, generator=gen)
+    refit = refit_inliers(subset, x_a, x_b, w, threshold=0.1)
+    err = lambda E: float(torch.linalg.norm(E[0, :3, 3] - T[:3, 3]))  # noqa: E731
+    # 8 noisy points fix the pose to centimetres; all 240 inliers to millimetres.
+    assert err(refit) < 0.5 * err(subset)
+    assert err(refit) < 0.003
+
+
+def test_inlier_refit_keeps_the_pose_without_enough_inliers() -> None:
+    T, x_a, x_b, _ = _noisy_with_outliers(5)
+    far = T.clone()[None]
+    far[0, :3, 3] += 5.0  # no correspondence within the threshold of this pose
+    w = torch.ones(1, x_a.shape[1], dtype=torch.float64)
+    assert torch.equal(refit_inliers(far, x_a, x_b, w, threshold=0.1), far)
