@@ -12,6 +12,7 @@ from recon.config import ModelConfig
 from recon.errors import CheckpointError
 from recon.io.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
+from recon.model.procrustes import refit_inliers
 from recon.pairwise import learned
 from recon.pairwise.learned import LearnedRegistration
 from recon.synthetic import SyntheticConfig, render_sequence
@@ -47,6 +48,21 @@ def test_registers_a_pair(frames: list[Frame]) -> None:
     # register_many gives the same answer (fixed subset seed per call).
     again = method.register_many([(frames[0], frames[1])])[0]
     assert np.allclose(again.T_a_b, result.T_a_b)
+
+
+def test_inference_refits_the_chosen_pose_on_its_inliers(frames: list[Frame]) -> None:
+    paper = LearnedRegistration.from_random_init(0, SMALL, refit_threshold_test=0.0).register(*frames)
+    refit = LearnedRegistration.from_random_init(0, SMALL, refit_threshold_test=0.1).register(*frames)
+    assert paper.success and refit.success
+    expected = refit_inliers(
+        torch.from_numpy(paper.T_a_b)[None],
+        torch.from_numpy(paper.points_a)[None],
+        torch.from_numpy(paper.points_b)[None],
+        torch.from_numpy(paper.weights)[None],
+        threshold=0.1,
+    )[0].numpy()
+    assert not np.allclose(refit.T_a_b, paper.T_a_b, atol=1e-9)
+    assert np.allclose(refit.T_a_b, expected, atol=1e-5)
 
 
 def test_too_few_valid_points_fails_cleanly(frames: list[Frame]) -> None:
