@@ -21,13 +21,12 @@ import numpy as np
 
 from recon.config import ExportConfig
 from recon.evaluate import AteResult, ate, rpe
-from recon.fuse import MeshData
 from recon.io.atomic import atomic_write_text
 from recon.io.mesh import write_mesh
 from recon.io.report import write_json, write_report_html, write_trajectory_plot
 from recon.io.trajectory import Edge, PoseGraph, write_g2o, write_kitti, write_log, write_tum
 from recon.posegraph import information_left_to_right
-from recon.types import Trajectory
+from recon.types import Mesh, Trajectory
 
 __all__ = ["Evaluation", "evaluate_trajectory", "export_run", "write_report"]
 
@@ -71,7 +70,7 @@ def evaluate_trajectory(ground_truth: Trajectory | None, estimate: Trajectory, r
 
 def export_run(
     out_dir: Path,
-    mesh: MeshData,
+    mesh: Mesh,
     trajectory: Trajectory,
     frame_ids: np.ndarray,
     graph: PoseGraph,

@@ -23,7 +23,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
@@ -34,9 +33,9 @@ from scipy.sparse.csgraph import connected_components
 from recon.config import FuseConfig
 from recon.errors import ConfigError
 from recon.geometry import invert_pose
-from recon.types import Frame, Intrinsics
+from recon.types import Frame, Intrinsics, Mesh
 
-__all__ = ["MeshData", "ProgressCallback", "fuse_frames", "remove_small_fragments", "triangle_components"]
+__all__ = ["ProgressCallback", "fuse_frames", "remove_small_fragments", "triangle_components"]
 
 logger = logging.getLogger(__name__)
 
@@ -45,27 +44,6 @@ ProgressCallback = Callable[[int, int], None]
 
 FrameInput = tuple[np.ndarray, np.ndarray] | Frame
 """(color (H, W, 3) uint8 RGB, depth (H, W) float32 metres, 0 invalid), or a ``recon.types.Frame``."""
-
-
-@dataclass
-class MeshData:
-    """A triangle mesh as arrays (the field order of ``recon.io.mesh.MeshArrays``).
-
-    vertices: (V, 3) float64, world frame, metres. triangles: (F, 3) int64 indices into vertices.
-    colors: (V, 3) float64 RGB in [0, 1].
-    """
-
-    vertices: np.ndarray
-    triangles: np.ndarray
-    colors: np.ndarray
-
-    @staticmethod
-    def empty() -> MeshData:
-        return MeshData(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3)))
-
-    @property
-    def is_empty(self) -> bool:
-        return len(self.triangles) == 0
 
 
 # ------------------------------------------------------------------------------------------------ fusion
@@ -77,7 +55,7 @@ def fuse_frames(
     intrinsics: Intrinsics,
     config: FuseConfig | None = None,
     progress: ProgressCallback | None = None,
-) -> MeshData:
+) -> Mesh:
     """Integrate frames into a TSDF at the given poses and extract the coloured mesh.
 
     frames: iterable (consumed once, streamed) of (color (H, W, 3) uint8 RGB, depth (H, W) float32 metres,
@@ -85,7 +63,7 @@ def fuse_frames(
     (camera-to-world), metres. intrinsics: the pinhole camera of the images (distortion is ignored, with a
     warning). Every ``config.every_kth`` frame is integrated, starting with frame 0.
 
-    Returns the mesh in the world frame (metres) with small fragments removed; an empty ``MeshData`` (and
+    Returns the mesh in the world frame (metres) with small fragments removed; an empty ``Mesh`` (and
     a warning) when nothing was observed often enough (``config.weight_threshold``). Raises ValueError when
     the frame count differs from the pose count, or a frame's size differs from the intrinsics.
     """
@@ -224,25 +202,25 @@ def _integrate(
     return True
 
 
-def _extract(grid: o3d.t.geometry.VoxelBlockGrid, config: FuseConfig) -> MeshData:
+def _extract(grid: o3d.t.geometry.VoxelBlockGrid, config: FuseConfig) -> Mesh:
     if grid.hashmap().size() == 0:
-        return MeshData.empty()
+        return Mesh.empty()
     mesh = grid.extract_triangle_mesh(weight_threshold=float(config.weight_threshold)).cpu()
     if "positions" not in mesh.vertex or mesh.vertex.positions.shape[0] == 0 or "indices" not in mesh.triangle:
-        return MeshData.empty()
+        return Mesh.empty()
     vertices = mesh.vertex.positions.numpy().astype(np.float64)
     triangles = mesh.triangle.indices.numpy().astype(np.int64)
     if "colors" in mesh.vertex:
         colors = np.clip(mesh.vertex.colors.numpy().astype(np.float64), 0.0, 1.0)
     else:
         colors = np.zeros_like(vertices)
-    return MeshData(vertices, triangles, colors)
+    return Mesh(vertices, triangles, colors)
 
 
 # ----------------------------------------------------------------------------------------- clean-up
 
 
-def remove_small_fragments(mesh: MeshData, min_triangles: int, min_fraction: float = 0.0) -> MeshData:
+def remove_small_fragments(mesh: Mesh, min_triangles: int, min_fraction: float = 0.0) -> Mesh:
     """Drop connected pieces with fewer than ``min_triangles`` triangles or fewer than ``min_fraction`` of the
     largest piece's; vertices no triangle uses are dropped too (indices renumbered, colours kept aligned).
 
@@ -266,12 +244,12 @@ def triangle_components(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
     return vertex_labels[triangles[:, 0]]
 
 
-def _keep_triangles(mesh: MeshData, keep: np.ndarray) -> MeshData:
+def _keep_triangles(mesh: Mesh, keep: np.ndarray) -> Mesh:
     triangles = mesh.triangles[keep]
     used = np.zeros(len(mesh.vertices), dtype=bool)
     used[triangles.ravel()] = True
     new_index = np.cumsum(used) - 1
-    return MeshData(mesh.vertices[used], new_index[triangles].astype(np.int64), mesh.colors[used])
+    return Mesh(mesh.vertices[used], new_index[triangles].astype(np.int64), mesh.colors[used])
 
 
 # ------------------------------------------------------------------------------------------- checking

@@ -48,13 +48,13 @@ import numpy as np
 
 from recon.config import Config, ModelConfig, config_dict, to_yaml
 from recon.errors import ConfigError, ReconError
-from recon.fuse import MeshData, fuse_frames
+from recon.fuse import fuse_frames
 from recon.graph import LoopsResult, OptimizeResult, detect_loops, optimize_segments
 from recon.io import open_sequence
 from recon.io.rundir import RunDir, fingerprint, sha256_file
 from recon.io.trajectory import Edge, PoseGraph
 from recon.register import FrameCache, RefinedRegistration, RegisterResult, register_sequence, valid_depth_pixels
-from recon.types import Frame, Sequence, Trajectory
+from recon.types import Frame, Mesh, Sequence, Trajectory
 
 __all__ = [
     "STAGES",
@@ -478,7 +478,7 @@ class _Run:
 
     # ------------------------------------------------------------------------------------------ fuse
 
-    def _compute_fuse(self) -> tuple[MeshData, dict[str, Any]]:
+    def _compute_fuse(self) -> tuple[Mesh, dict[str, Any]]:
         optimized: OptimizeResult = self.get("optimize")
         cfg = self.config.fuse
         chosen = optimized.main_frames[:: max(cfg.every_kth, 1)]
@@ -510,14 +510,14 @@ class _Run:
         stats.update(vertices=len(mesh.vertices), triangles=len(mesh.triangles))
         return mesh, stats
 
-    def _save_fuse(self, result: tuple[MeshData, dict[str, Any]]) -> list[Path]:
+    def _save_fuse(self, result: tuple[Mesh, dict[str, Any]]) -> list[Path]:
         mesh, stats = result
         arrays = {"vertices": mesh.vertices, "triangles": mesh.triangles, "colors": mesh.colors}
         return [self.rundir.save_arrays("fuse", arrays), self.rundir.save_json("fuse", stats)]
 
-    def _load_fuse(self) -> tuple[MeshData, dict[str, Any]]:
+    def _load_fuse(self) -> tuple[Mesh, dict[str, Any]]:
         a = self.rundir.load_arrays("fuse")
-        return MeshData(a["vertices"], a["triangles"], a["colors"]), self.rundir.load_json("fuse")
+        return Mesh(a["vertices"], a["triangles"], a["colors"]), self.rundir.load_json("fuse")
 
     # ---------------------------------------------------------------------------------------- export
 
@@ -679,7 +679,7 @@ class _Run:
 # ---------------------------------------------------------------------------------------------- helpers
 
 
-def canonical_mesh(mesh: MeshData) -> MeshData:
+def canonical_mesh(mesh: Mesh) -> Mesh:
     """The same mesh with vertices sorted by (x, y, z) and triangles by their vertex indices.
 
     Open3D's parallel marching cubes emits vertices in a different order on every run; sorting makes equal
@@ -693,7 +693,7 @@ def canonical_mesh(mesh: MeshData) -> MeshData:
     first = np.argmin(triangles, axis=1)
     triangles = np.take_along_axis(triangles, (first[:, None] + np.arange(3)[None]) % 3, axis=1)
     triangles = triangles[np.lexsort(triangles.T[::-1])]
-    return MeshData(mesh.vertices[order], triangles, mesh.colors[order])
+    return Mesh(mesh.vertices[order], triangles, mesh.colors[order])
 
 
 def _edge_summary(register: RegisterResult) -> dict[str, Any]:

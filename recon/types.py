@@ -1,4 +1,4 @@
-"""Shared vocabulary: intrinsics, frames, sequences, trajectories.
+"""Shared vocabulary: intrinsics, frames, sequences, trajectories, meshes.
 
 Conventions used everywhere in recon:
 
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -191,6 +192,26 @@ class Sequence:
             ground_truth_index=gt_index,
             frame_ids=np.asarray(self.frame_ids)[idx],
         )
+
+
+class Mesh(NamedTuple):
+    """A triangle mesh as arrays; unpacks as ``vertices, triangles, colors = mesh``.
+
+    vertices: (V, 3) float64, metres (world frame for a fused mesh). triangles: (F, 3) int64 indices
+    into vertices. colors: (V, 3) float64 RGB in [0, 1], or None when the mesh has no vertex colours.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    colors: np.ndarray | None
+
+    @staticmethod
+    def empty() -> Mesh:
+        return Mesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), np.zeros((0, 3)))
+
+    @property
+    def is_empty(self) -> bool:
+        return len(self.triangles) == 0
 
 
 @dataclass

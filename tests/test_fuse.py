@@ -9,11 +9,11 @@ import open3d as o3d
 import pytest
 
 from recon.config import FuseConfig
-from recon.fuse import MeshData, fuse_frames, remove_small_fragments
+from recon.fuse import fuse_frames, remove_small_fragments
 from recon.geometry import backproject, invert_pose, project, transform_points
 from recon.meshmetrics import mesh_accuracy_completeness
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
-from recon.types import Frame
+from recon.types import Frame, Mesh
 
 VOXEL = 0.02
 DEPTH_MAX = 5.0
@@ -28,7 +28,7 @@ def sequence() -> SyntheticSequence:
 
 
 @pytest.fixture(scope="module")
-def mesh(sequence: SyntheticSequence) -> MeshData:
+def mesh(sequence: SyntheticSequence) -> Mesh:
     return fuse_frames(zip(sequence.colors, sequence.depths, strict=True), sequence.poses, sequence.intrinsics, CONFIG)
 
 
@@ -51,7 +51,7 @@ def observed_points(sequence: SyntheticSequence, depth_max: float, stride: int =
 # --------------------------------------------------------------------------------------------- fusion
 
 
-def test_fused_mesh_is_not_empty(mesh: MeshData) -> None:
+def test_fused_mesh_is_not_empty(mesh: Mesh) -> None:
     """Fails on an empty mesh (the legacy ScalableTSDFVolume of open3d 0.20 silently integrates nothing)."""
     assert len(mesh.triangles) > 1000
     assert mesh.vertices.dtype == np.float64 and mesh.vertices.shape[1] == 3
@@ -60,14 +60,14 @@ def test_fused_mesh_is_not_empty(mesh: MeshData) -> None:
     assert mesh.colors.min() >= 0.0 and mesh.colors.max() <= 1.0
 
 
-def test_vertices_lie_on_the_true_surface(sequence: SyntheticSequence, mesh: MeshData) -> None:
+def test_vertices_lie_on_the_true_surface(sequence: SyntheticSequence, mesh: Mesh) -> None:
     distance = surface_distance(sequence, mesh.vertices)
     # Measured: mean 1.3 mm, 95% 2.8 mm. A half-pixel error in the intrinsics handed to Open3D gives 5.4 mm.
     assert distance.mean() < 0.15 * VOXEL, distance.mean()
     assert np.percentile(distance, 95) < 0.5 * VOXEL, np.percentile(distance, 95)
 
 
-def test_fscore_on_the_observed_region(sequence: SyntheticSequence, mesh: MeshData) -> None:
+def test_fscore_on_the_observed_region(sequence: SyntheticSequence, mesh: Mesh) -> None:
     metrics = mesh_accuracy_completeness(mesh.vertices, observed_points(sequence, DEPTH_MAX), threshold=0.05)
     assert metrics["accuracy"] < 1.5 * VOXEL
     assert metrics["precision"] > 0.95
@@ -75,7 +75,7 @@ def test_fscore_on_the_observed_region(sequence: SyntheticSequence, mesh: MeshDa
     assert metrics["fscore"] > 0.9
 
 
-def test_colours_match_the_rendered_images(sequence: SyntheticSequence, mesh: MeshData) -> None:
+def test_colours_match_the_rendered_images(sequence: SyntheticSequence, mesh: Mesh) -> None:
     errors = []
     for k in (0, 15, 29):
         cam = transform_points(invert_pose(sequence.poses[k]), mesh.vertices)
@@ -94,7 +94,7 @@ def test_colours_match_the_rendered_images(sequence: SyntheticSequence, mesh: Me
     assert errors.mean() < 0.05, errors.mean()
 
 
-def test_depth_beyond_depth_max_is_ignored(sequence: SyntheticSequence, mesh: MeshData) -> None:
+def test_depth_beyond_depth_max_is_ignored(sequence: SyntheticSequence, mesh: Mesh) -> None:
     depth_max = 2.0
     config = FuseConfig(voxel_size=VOXEL, depth_max=depth_max)
     near = fuse_frames(zip(sequence.colors, sequence.depths, strict=True), sequence.poses, sequence.intrinsics, config)
@@ -160,13 +160,13 @@ def test_remove_small_fragments_drops_a_tiny_separate_piece() -> None:
     triangles = np.concatenate([big_t + len(tiny_v), tiny_t])
     colors = np.zeros_like(vertices)
     colors[len(tiny_v) :, 0] = 1.0  # big piece red, tiny piece black
-    cleaned = remove_small_fragments(MeshData(vertices, triangles, colors), min_triangles=10)
+    cleaned = remove_small_fragments(Mesh(vertices, triangles, colors), min_triangles=10)
     assert len(cleaned.triangles) == len(big_t) and len(cleaned.vertices) == len(big_v)
     np.testing.assert_allclose(cleaned.vertices[cleaned.triangles], big_v[big_t])
     assert np.all(cleaned.colors[:, 0] == 1.0)
     # Relative limit: a second, half-size piece survives 0.4 but not 0.6 of the largest.
     half_v, half_t = grid_mesh(15)
-    two = MeshData(
+    two = Mesh(
         np.concatenate([big_v, half_v + 5.0]),
         np.concatenate([big_t, half_t + len(big_v)]),
         np.zeros((len(big_v) + len(half_v), 3)),

@@ -233,14 +233,14 @@ def test_sigkill_at_a_random_moment_with_refinement(medium_seq: Path, tmp_path: 
 
 def test_canonical_mesh_order_is_independent_of_the_input_order() -> None:
     rng = np.random.default_rng(0)
-    from recon.fuse import MeshData
+    from recon.types import Mesh
 
     vertices, colors = rng.normal(size=(50, 3)), rng.uniform(size=(50, 3))
     triangles = rng.integers(0, 50, size=(80, 3))
     perm, tperm = rng.permutation(50), rng.permutation(80)
     inverse = np.argsort(perm)
-    shuffled = MeshData(vertices[perm], inverse[triangles][tperm], colors[perm])
-    a, b = canonical_mesh(MeshData(vertices, triangles, colors)), canonical_mesh(shuffled)
+    shuffled = Mesh(vertices[perm], inverse[triangles][tperm], colors[perm])
+    a, b = canonical_mesh(Mesh(vertices, triangles, colors)), canonical_mesh(shuffled)
     np.testing.assert_array_equal(a.vertices, b.vertices)
     np.testing.assert_array_equal(a.triangles, b.triangles)
     np.testing.assert_array_equal(a.colors, b.colors)

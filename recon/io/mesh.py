@@ -17,30 +17,19 @@ from __future__ import annotations
 import logging
 import os
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from recon.errors import InputError
 from recon.io.atomic import atomic_path
+from recon.types import Mesh
 
-__all__ = ["MESH_SUFFIXES", "MeshArrays", "mesh_from_open3d", "read_mesh", "write_mesh"]
+__all__ = ["MESH_SUFFIXES", "mesh_from_open3d", "read_mesh", "write_mesh"]
 
 logger = logging.getLogger(__name__)
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
-
-
-class MeshArrays(NamedTuple):
-    """A triangle mesh as arrays; unpacks as ``vertices, triangles, colors = mesh``.
-
-    vertices: (V, 3) float64. triangles: (F, 3) int64 indices into vertices.
-    colors: (V, 3) float64 RGB in [0, 1], or None when the mesh has no vertex colours.
-    """
-
-    vertices: np.ndarray
-    triangles: np.ndarray
-    colors: np.ndarray | None
 
 
 def write_mesh(
@@ -67,7 +56,7 @@ def write_mesh(
     logger.debug("wrote %s: %d vertices, %d triangles", path, len(mesh.vertices), len(mesh.triangles))
 
 
-def read_mesh(path: str | os.PathLike) -> MeshArrays:
+def read_mesh(path: str | os.PathLike) -> Mesh:
     """Read a triangle mesh (.ply through Open3D, .obj / .glb through trimesh).
 
     Returns vertices (V, 3) float64, triangles (F, 3) int64, colours (V, 3) float64 in [0, 1] or None.
@@ -83,7 +72,7 @@ def read_mesh(path: str | os.PathLike) -> MeshArrays:
     return mesh
 
 
-def mesh_from_open3d(mesh: Any) -> MeshArrays:
+def mesh_from_open3d(mesh: Any) -> Mesh:
     """Arrays of an Open3D mesh: legacy ``geometry.TriangleMesh`` or tensor ``t.geometry.TriangleMesh``.
 
     Colours are returned as float64 in [0, 1] (None when the mesh has none).
@@ -96,7 +85,7 @@ def mesh_from_open3d(mesh: Any) -> MeshArrays:
         vertices = np.asarray(mesh.vertices)
         triangles = np.asarray(mesh.triangles)
         colors = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
-    return MeshArrays(
+    return Mesh(
         np.asarray(vertices, dtype=np.float64).reshape(-1, 3),
         np.asarray(triangles, dtype=np.int64).reshape(-1, 3),
         None if colors is None else _float_colors(colors),
@@ -115,7 +104,7 @@ def _suffix(path: Path) -> str:
     return suffix
 
 
-def _checked_arrays(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None) -> MeshArrays:
+def _checked_arrays(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray | None) -> Mesh:
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(triangles)
     if v.ndim != 2 or v.shape[1] != 3 or len(v) == 0:
@@ -134,7 +123,7 @@ def _checked_arrays(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndar
         if c.shape != v.shape:
             raise ValueError(f"colors must be (V, 3) = {v.shape}, got shape {c.shape}")
         c = _float_colors(c)
-    return MeshArrays(v, f.astype(np.int64), c)
+    return Mesh(v, f.astype(np.int64), c)
 
 
 def _float_colors(colors: np.ndarray) -> np.ndarray:
@@ -152,7 +141,7 @@ def _uint8_colors(colors: np.ndarray) -> np.ndarray:
     return np.clip(np.rint(colors * 255.0), 0, 255).astype(np.uint8)
 
 
-def _write_ply(path: Path, mesh: MeshArrays) -> None:
+def _write_ply(path: Path, mesh: Mesh) -> None:
     import open3d as o3d
 
     o3d_mesh = o3d.geometry.TriangleMesh(
@@ -174,14 +163,14 @@ def _write_ply(path: Path, mesh: MeshArrays) -> None:
         raise OSError(f"{path}: Open3D could not write the mesh")
 
 
-def _read_ply(path: Path) -> MeshArrays:
+def _read_ply(path: Path) -> Mesh:
     import open3d as o3d
 
     mesh = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False, print_progress=False)
     return mesh_from_open3d(mesh)
 
 
-def _write_trimesh(path: Path, mesh: MeshArrays, file_type: str) -> None:
+def _write_trimesh(path: Path, mesh: Mesh, file_type: str) -> None:
     import trimesh
 
     colors = None
@@ -193,7 +182,7 @@ def _write_trimesh(path: Path, mesh: MeshArrays, file_type: str) -> None:
     tm.export(str(path), file_type=file_type, **options)
 
 
-def _read_trimesh(path: Path) -> MeshArrays:
+def _read_trimesh(path: Path) -> Mesh:
     import trimesh
 
     try:
@@ -206,4 +195,4 @@ def _read_trimesh(path: Path) -> MeshArrays:
     visual = getattr(tm, "visual", None)
     if visual is not None and visual.kind == "vertex":
         colors = np.asarray(visual.vertex_colors)[:, :3].astype(np.float64) / 255.0
-    return MeshArrays(vertices, triangles, colors)
+    return Mesh(vertices, triangles, colors)
