@@ -209,12 +209,12 @@ def train(
     generator = torch.Generator().manual_seed(tcfg.seed)
     data_list = [{"name": s.name, "format": s.format, "source": s.source, "frames": len(s)} for s in sequences]
     ckpt_path, log_path = out / "checkpoint.pt", out / "log.jsonl"
-    step = 0
+    step, init = 0, None
     if resume and ckpt_path.exists():
-        step = _resume(ckpt_path, model, optimizer, generator, mcfg, tcfg)
+        step, init = _resume(ckpt_path, model, optimizer, generator, mcfg, tcfg)
         logger.info("resuming %s at step %d", ckpt_path, step)
     elif init_checkpoint is not None:
-        _load_weights(Path(init_checkpoint), model)
+        init = _load_weights(Path(init_checkpoint), model)
         logger.info("starting from the weights of %s", init_checkpoint)
     _truncate_log(log_path, step)
     val_seqs = [s for s in (val_sequences or []) if s.has_ground_truth]
@@ -226,6 +226,7 @@ def train(
             "model_config": asdict(mcfg),
             "train_config": asdict(tcfg),
             "data": data_list,
+            "init": init,
             "step": current,
             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         }
@@ -296,8 +297,8 @@ def _resume(
     generator: torch.Generator,
     mcfg: ModelConfig,
     tcfg: TrainConfig,
-) -> int:
-    """Load the latest checkpoint into model, optimizer and generator; returns its step."""
+) -> tuple[int, dict | None]:
+    """Load the latest checkpoint into model, optimizer and generator; returns its step and ``init`` record."""
     data = load_checkpoint(path, MODEL_VERSION)
     if data["model_config"] != asdict(mcfg):
         raise CheckpointError(f"{path}: written with another model config; use another --out or resume=False")
@@ -312,11 +313,15 @@ def _resume(
         generator.set_state(data["generator"])
     except (RuntimeError, KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: cannot resume ({str(exc).splitlines()[0]})") from None
-    return int(data["step"])
+    return int(data["step"]), data.get("init")
 
 
-def _load_weights(path: Path, model: RegistrationModel) -> None:
-    """Load a checkpoint's model weights into ``model`` (CheckpointError when the architecture differs)."""
+def _load_weights(path: Path, model: RegistrationModel) -> dict:
+    """Load a checkpoint's model weights into ``model`` (CheckpointError when the architecture differs).
+
+    Returns the lineage record stored as the new run's ``init``: that checkpoint's path, step, training
+    config, data list and its own ``init`` (so a fine-tuned model names every run it descends from).
+    """
     data = load_checkpoint(path, MODEL_VERSION)
     stored = data.get("model_config") or {}
     mismatch = [k for k, v in model.architecture().items() if k in stored and stored[k] != v]
@@ -326,6 +331,7 @@ def _load_weights(path: Path, model: RegistrationModel) -> None:
         model.load_state_dict(data["model"])
     except (RuntimeError, KeyError, TypeError) as exc:
         raise CheckpointError(f"{path}: weights do not fit the network ({str(exc).splitlines()[0]})") from None
+    return {key: data.get(key) for key in ("train_config", "data", "step", "init")} | {"path": str(path)}
 
 
 def _append_log(path: Path, record: dict) -> None:

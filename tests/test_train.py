@@ -72,3 +72,16 @@ def test_sequence_shorter_than_gap(sequence: Sequence, tmp_path: Path) -> None:
     short = sequence.select(range(4))
     with pytest.raises(ReconError, match="too short for pairs 4 frames apart"):
         train([short], _config(2), tmp_path / "short")
+
+
+def test_fine_tuning_records_its_lineage(sequence: Sequence, tmp_path: Path) -> None:
+    first = train([sequence], _config(2), tmp_path / "first")
+    second = train([sequence], _config(2, lr=1e-4), tmp_path / "second", init_checkpoint=first.model_path)
+    saved = load_checkpoint(second.model_path)
+    assert load_checkpoint(first.model_path)["init"] is None
+    assert saved["init"]["path"] == str(first.model_path)
+    assert saved["init"]["train_config"]["lr"] == 1e-3 and saved["train_config"]["lr"] == 1e-4
+    assert saved["init"]["data"][0]["name"] == sequence.name
+    # A resumed fine-tuning run keeps the record.
+    third = train([sequence], _config(3, lr=1e-4), tmp_path / "second", init_checkpoint=first.model_path)
+    assert load_checkpoint(third.model_path)["init"]["path"] == str(first.model_path)
