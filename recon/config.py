@@ -93,6 +93,8 @@ class ModelConfig:
     subsets_test: int = 100
     subset_size_train: int = 80
     subset_size_test: int = 80
+    """Correspondences per subset. The paper trains with 10 x 80 and tests with 100 x 20; at test 20 and 80
+    gave the same held-out accuracy here with the inlier refit (SUN3D fragment-2 and 7-Scenes 800-999)."""
     refit_threshold_train: float = 0.0
     refit_threshold_test: float = 0.1
     """After the randomized optimisation, refit on the correspondences within this many metres of the chosen
@@ -252,6 +254,11 @@ class LoopConfig:
     """The same for rotation, degrees (0 = off)."""
     batch_size: int = 8
     """Candidates registered per ``register_many`` call (methods that batch, e.g. ``learned`` on a GPU)."""
+    guess_from_estimate: bool = True
+    """Where the pairwise method's pose of a candidate fails, refine the relative pose of the current
+    (chained) estimate instead (``recon.register.RefinedRegistration``; within ``register.refine_guess_max_*``),
+    then verify it like any other. Measured on RedKitchen (1000 frames, train.steps=0): 126 of 200 candidates
+    kept instead of 114, ATE 4.55 -> 4.43 cm (Sim3 3.86 -> 3.71)."""
 
 
 @dataclass
@@ -271,7 +278,9 @@ class RegisterConfig:
     keyframe_every: int = 5
     """``every_n``: frames between keyframes. Measured (learned + hybrid refinement, ATE): RedKitchen 1000 frames
     4.6 cm at 5 with skip edges, 4.8 cm at 3 without; SUN3D fragment-2 1.35 vs 2.2 cm; but RedKitchen frames
-    0-299 3.5 vs 2.0 cm. About 6 fps end to end either way on the 2 shared cores."""
+    0-299 3.5 vs 2.0 cm. About 6 fps end to end either way on the 2 shared cores. With four odometry levels,
+    skip edges and loops refined from the estimate: RedKitchen 4.46 / 3.51 cm (SE3 / Sim3) at 3 vs 4.43 / 3.71 at
+    5, for two thirds more register time."""
     keyframe_translation: float = 0.08
     """``motion``: metres of camera motion since the last keyframe that start a new one."""
     keyframe_rotation_deg: float = 8.0
@@ -291,12 +300,20 @@ class RegisterConfig:
     refine_method: str = "hybrid"
     """Refinement stages joined by ``+``, run in order, each from the previous pose: RGB-D odometry
     ``point-to-plane`` or ``hybrid`` (depth + intensity), multi-scale ICP ``icp`` (point-to-plane) or
-    ``colored-icp``; e.g. ``point-to-plane+colored-icp``."""
+    ``colored-icp``; e.g. ``point-to-plane+colored-icp``. Measured ATE (SE3 / Sim3 cm, learned, train.steps=0,
+    four odometry levels): RedKitchen 1000 frames hybrid 4.55 / 3.86, hybrid+icp 6.18 / 6.13,
+    point-to-plane (three levels) 6.97 / 6.85; SUN3D fragment-2 hybrid 1.14 / 0.69, point-to-plane 0.85 / 0.54,
+    point-to-plane+icp 0.84 / 0.53; fragment-1 hybrid 2.69 / 1.55, point-to-plane 4.89 / 3.65, hybrid+icp 3.71 /
+    2.20. Geometry-only stages shrink the trajectory less but bend it more on RedKitchen, and slide on
+    fragment-1's planes; hybrid is the one that holds everywhere."""
     refine_width: int = 320
     """Image width for refinement (320: half of 640 x 480, 2-4x faster than full size and as accurate here);
     narrower images are used as they are. Depth is subsampled, colour area-averaged."""
-    refine_iterations: list[int] = field(default_factory=lambda: [10, 10, 5])
-    """Gauss-Newton iterations per pyramid level, coarsest first."""
+    refine_iterations: list[int] = field(default_factory=lambda: [10, 10, 10, 5])
+    """RGB-D odometry stages: Gauss-Newton iterations per pyramid level, coarsest first (one entry per level).
+    Measured: the three levels [10, 10, 5] did not converge from a start 8 cm off (synthetic room, 33 mm
+    left; four levels: 0.4 mm, 137 vs 118 ms); ATE (learned, train.steps=0) SUN3D fragment-1 4.76 -> 2.69 cm,
+    fragment-2 1.35 -> 1.14 cm."""
     refine_depth_max: float = 4.0
     """Depth beyond this many metres is ignored by the refinement."""
     refine_min_fitness: float = 0.6
@@ -311,10 +328,11 @@ class RegisterConfig:
     (the geometric check then judges the result) ..."""
     refine_guess_max_rotation_deg: float = 20.0
     """... and this many degrees."""
-    refine_icp_voxels: list[float] = field(default_factory=lambda: [0.04, 0.02, 0.01])
-    """``icp`` / ``colored-icp`` stages: voxel sizes in metres of the clouds, coarsest first (the clouds are
-    back-projected from depth at ``refine_width``)."""
-    refine_icp_iterations: list[int] = field(default_factory=lambda: [30, 20, 14])
+    refine_icp_width: int = 160
+    """``icp`` / ``colored-icp`` stages: the clouds are back-projected from depth subsampled to this width."""
+    refine_icp_voxels: list[float] = field(default_factory=lambda: [0.02])
+    """``icp`` / ``colored-icp`` stages: voxel sizes in metres of the clouds, coarsest first."""
+    refine_icp_iterations: list[int] = field(default_factory=lambda: [15])
     """ICP iterations per voxel size (the last repeats for extra sizes)."""
     refine_icp_distance: float = 1.5
     """ICP correspondence distance as a multiple of the voxel size."""

@@ -431,7 +431,8 @@ def verify_candidates(
     frame-index pairs or ``LoopCandidate`` s; each is registered as ``method.register(frame_i, frame_j)``
     (through ``register_many`` in batches of ``config.batch_size``). poses: (N, 4, 4) current
     ``T_world_cam`` estimate of the frames in ``keyframe_ids`` (None: indexed by frame index), or None;
-    it only feeds the estimate-disagreement numbers and their optional thresholds. Returns one
+    it feeds the estimate-disagreement numbers and their optional thresholds and, with
+    ``config.guess_from_estimate``, the guesses of a method that takes them. Returns one
     ``LoopEdge`` per candidate, in order; ``accepted`` ones are the loops for the pose graph.
 
     Checks: success, ``confidence >= min_confidence``, ``depth_overlap`` with ``overlap >= min_overlap``
@@ -446,7 +447,7 @@ def verify_candidates(
         batch = items[start : start + step]
         pairs = [(get(c.i), get(c.j)) for c in batch]
         t0 = time.perf_counter()
-        results = register_many(method, pairs)
+        results = _register_batch(method, pairs, batch, lookup, config)
         batch_seconds = (time.perf_counter() - t0) / len(batch)
         for cand, (fi, fj), result in zip(batch, pairs, results, strict=True):
             edges.append(_check(cand, fi, fj, result, lookup, config, batch_seconds))
@@ -454,6 +455,26 @@ def verify_candidates(
             progress(len(edges), len(items))
     _log_summary(edges)
     return edges
+
+
+def _register_batch(
+    method: PairwiseMethod,
+    pairs: list[tuple[Frame, Frame]],
+    batch: list[LoopCandidate],
+    lookup: Callable[[int], np.ndarray | None],
+    config: LoopConfig,
+) -> list[PairResult]:
+    """Register the pairs; with ``config.guess_from_estimate`` and a method that takes guesses
+    (``RefinedRegistration.estimate_many``), the current estimate's relative pose of each candidate is its
+    guess, refined where the method's own pose fails."""
+    estimate_many = getattr(method, "estimate_many", None)
+    if not (config.guess_from_estimate and callable(estimate_many)):
+        return register_many(method, pairs)
+    inits: list[np.ndarray | None] = []
+    for cand in batch:
+        pose_i, pose_j = lookup(cand.i), lookup(cand.j)
+        inits.append(relative_pose(pose_i, pose_j) if pose_i is not None and pose_j is not None else None)
+    return [e.result for e in estimate_many(pairs, inits)]
 
 
 def _check(

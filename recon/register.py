@@ -2,12 +2,13 @@
 
 ``register_sequence`` picks keyframes (every N frames, or when the motion tracked by RGB-D odometry
 since the last one is large enough), registers each keyframe to the previous one (and, optionally, to the
-one before that: skip edges) with a pairwise method, refines each pose with Open3D tensor RGB-D odometry
-initialised from it (``RefinedRegistration``), and checks it geometrically (depth agreement). A pair that
-fails is bridged by a weak constant-velocity edge; a long run of failures ends a segment. The result holds
-the keyframes, the edges with their information matrices and quality scores, the chained initial poses,
-an appearance descriptor per keyframe (for loop candidates) and, where tracked, each non-keyframe's pose
-relative to its keyframe.
+one before that: skip edges) with a pairwise method, refines each pose with the stages of
+``register.refine_method`` (Open3D tensor RGB-D odometry and/or ICP, ``refine_pose``) initialised from it
+(``RefinedRegistration``), and checks it geometrically (depth agreement). Where the base pose fails, the
+constant-velocity motion guess is refined and checked instead. A pair that fails is bridged by a weak
+constant-velocity edge; a long run of failures ends a segment. The result holds the keyframes, the edges
+with their information matrices and quality scores, the chained initial poses, an appearance descriptor
+per keyframe (for loop candidates) and, where tracked, each non-keyframe's pose relative to its keyframe.
 
 Conventions (``recon.types``): poses are ``T_world_cam`` (camera-to-world, metres); an edge ``T_i_j`` maps
 points of camera j into camera i; information matrices are (6, 6), ordered (rotation, translation), for a
@@ -29,7 +30,7 @@ import open3d as o3d
 
 from recon.config import LoopConfig, RegisterConfig
 from recon.errors import ConfigError, InputError
-from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp, so3_log
+from recon.geometry import backproject, invert_pose, make_pose, rotation_angle_deg, so3_exp, so3_log
 from recon.loops import appearance_descriptor, depth_overlap
 from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
 from recon.types import Frame, PairResult, Sequence
@@ -119,7 +120,8 @@ class Refinement:
     """RGB-D odometry of frame b onto frame a from an initial pose.
 
     T_a_b: (4, 4) the refined pose (points of b into a; the initial pose when not ``accepted``).
-    fitness: fraction of b's valid depth pixels with an inlier correspondence. moved_m / moved_deg: how far
+    fitness: the last stage's inlier fraction: of b's valid depth pixels (odometry) or of b's downsampled
+    cloud points (ICP) with a correspondence. moved_m / moved_deg: how far
     the refinement moved the initial pose. reason: why it was not accepted ('' when it was).
     """
 
@@ -136,13 +138,30 @@ _ODOMETRY_METHODS = {
     "point-to-plane": o3d.t.pipelines.odometry.Method.PointToPlane,
     "hybrid": o3d.t.pipelines.odometry.Method.Hybrid,
 }
+"""Refinement stages by Open3D tensor multi-scale RGB-D odometry (image pyramids of ``refine_width``)."""
+
+_ICP_METHODS = ("icp", "colored-icp")
+"""Refinement stages by Open3D tensor multi-scale ICP on voxel-downsampled clouds (``refine_icp_voxels``):
+point-to-plane, or coloured ICP (Park et al. 2017, Open3D's reconstruction system's refinement)."""
+
+REFINE_STAGES = (*_ODOMETRY_METHODS, *_ICP_METHODS)
 
 
-def _odometry_image(frame: Frame, scale: float, depth_max: float) -> tuple[o3d.t.geometry.RGBDImage, np.ndarray, float]:
-    """(Open3D RGBD image, K (3, 3), fraction of valid depth pixels) of a frame at ``scale``.
+def refine_stages(method: str) -> list[str]:
+    """The stages of a ``register.refine_method`` such as ``point-to-plane+icp`` (run in order); ConfigError
+    when a stage is unknown."""
+    stages = [m.strip() for m in str(method).split("+") if m.strip()]
+    bad = [m for m in stages if m not in REFINE_STAGES]
+    if not stages or bad:
+        raise ConfigError(f"register.refine_method: {method!r} must be one or more of {REFINE_STAGES} joined by '+'")
+    return stages
+
+
+def _subsample(frame: Frame, scale: float, depth_max: float) -> tuple[np.ndarray, np.ndarray, Any]:
+    """(colour (h, w, 3) uint8, depth (h, w) float32 metres with 0 invalid, Intrinsics) of a frame at ``scale``.
 
     Depth is subsampled at the nearest pixel (averaging would invent depths at edges), colour area-averaged;
-    K follows ``Intrinsics.scaled`` (pixel centres at integer coordinates).
+    the intrinsics follow ``Intrinsics.scaled`` (pixel centres at integer coordinates).
     """
     color, depth, intr = frame.color, np.asarray(frame.depth, dtype=np.float32), frame.intrinsics
     h0, w0 = depth.shape
@@ -154,6 +173,12 @@ def _odometry_image(frame: Frame, scale: float, depth_max: float) -> tuple[o3d.t
         color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
         intr = intr.scaled(w, h)
     depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= depth_max), depth, np.float32(0.0))
+    return color, depth, intr
+
+
+def _odometry_image(frame: Frame, scale: float, depth_max: float) -> tuple[o3d.t.geometry.RGBDImage, np.ndarray, float]:
+    """(Open3D RGBD image, K (3, 3), fraction of valid depth pixels) of a frame at ``scale`` (``_subsample``)."""
+    color, depth, intr = _subsample(frame, scale, depth_max)
     valid = float(np.count_nonzero(depth)) / depth.size
     image = o3d.t.geometry.RGBDImage(
         o3d.t.geometry.Image(np.ascontiguousarray(color)),
@@ -162,22 +187,66 @@ def _odometry_image(frame: Frame, scale: float, depth_max: float) -> tuple[o3d.t
     return image, intr.K, valid
 
 
-def refine_pose(frame_a: Frame, frame_b: Frame, init_T_a_b: np.ndarray, config: RegisterConfig) -> Refinement:
-    """Refine ``T_a_b`` (points of b into a) with Open3D tensor multi-scale RGB-D odometry from ``init_T_a_b``.
+class _CloudCache:
+    """Voxel-downsampled point clouds (normals, colours; colour gradients for coloured ICP) of recent frames.
 
-    Frame b is Open3D's source and a its target, so Open3D's source-to-target transformation is ``T_a_b``.
-    Accepted when the inlier fraction reaches ``config.refine_min_fitness`` and the pose moved by at most
-    ``refine_max_translation`` metres and ``refine_max_rotation_deg`` degrees from the initial one.
+    A keyframe takes part in several edges (odometry, skip, loops), so its clouds are built once. Keyed by the
+    frame's index and checked by identity, so a different ``Frame`` with the same index is rebuilt.
     """
-    start = time.perf_counter()
-    init = np.asarray(init_T_a_b, dtype=np.float64)
-    if config.refine_method not in _ODOMETRY_METHODS:
-        raise ConfigError(f"register.refine_method: {config.refine_method!r} is not one of {tuple(_ODOMETRY_METHODS)}")
+
+    def __init__(self, capacity: int = 8) -> None:
+        self.capacity = capacity
+        self._entries: OrderedDict[int, tuple[Frame, dict[tuple[float, ...], o3d.t.geometry.PointCloud]]] = (
+            OrderedDict()
+        )
+
+    def get(self, frame: Frame, config: RegisterConfig, voxel: float, colored: bool) -> o3d.t.geometry.PointCloud:
+        """The cloud of ``frame`` (camera coordinates, metres) at voxel size ``voxel`` metres."""
+        entry = self._entries.get(frame.index)
+        if entry is None or entry[0] is not frame:
+            entry = (frame, {})
+            self._entries[frame.index] = entry
+        self._entries.move_to_end(frame.index)
+        while len(self._entries) > self.capacity:
+            self._entries.popitem(last=False)
+        key = (float(voxel), float(config.refine_icp_width), float(config.refine_depth_max), float(colored))
+        if key not in entry[1]:
+            entry[1][key] = _make_cloud(frame, config, voxel, colored)
+        return entry[1][key]
+
+
+def _make_cloud(frame: Frame, config: RegisterConfig, voxel: float, colored: bool) -> o3d.t.geometry.PointCloud:
+    """Frame's depth at ``refine_icp_width`` back-projected, voxel-downsampled, with normals (oriented towards the
+    camera), colours in [0, 1] and, when ``colored``, colour gradients (for coloured ICP)."""
+    scale = min(1.0, config.refine_icp_width / frame.depth.shape[1])
+    color, depth, intr = _subsample(frame, scale, config.refine_depth_max)
+    points, flat = backproject(depth, intr)
+    colors = color.reshape(-1, 3)[flat].astype(np.float32) / 255.0
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
+    cloud.point.colors = o3d.core.Tensor(colors)
+    if len(points) == 0:
+        return cloud
+    cloud = cloud.voxel_down_sample(float(voxel))
+    radius = 2.5 * float(voxel)
+    cloud.estimate_normals(max_nn=30, radius=radius)
+    cloud.orient_normals_towards_camera_location(o3d.core.Tensor(np.zeros(3, dtype=np.float32)))
+    if colored:
+        cloud.estimate_color_gradients(max_nn=30, radius=radius)
+    return cloud
+
+
+_CLOUDS = _CloudCache()
+
+
+def _odometry_stage(
+    frame_a: Frame, frame_b: Frame, init: np.ndarray, method: str, config: RegisterConfig
+) -> tuple[np.ndarray, float, str]:
+    """(T_a_b, inlier fraction of b's valid depth pixels, error message or '') of tensor RGB-D odometry."""
     scale = min(1.0, config.refine_width / frame_b.depth.shape[1])
     source, K, valid_b = _odometry_image(frame_b, scale, config.refine_depth_max)
     target, _, _ = _odometry_image(frame_a, scale, config.refine_depth_max)
     if valid_b <= 0:
-        return Refinement(init, False, reason="frame b has no valid depth", seconds=time.perf_counter() - start)
+        return init, 0.0, "frame b has no valid depth"
     criteria = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(int(n)) for n in config.refine_iterations]
     try:
         result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
@@ -188,24 +257,95 @@ def refine_pose(frame_a: Frame, frame_b: Frame, init_T_a_b: np.ndarray, config: 
             1.0,
             float(config.refine_depth_max),
             criteria,
-            _ODOMETRY_METHODS[config.refine_method],
+            _ODOMETRY_METHODS[method],
         )
     except RuntimeError as exc:  # Open3D raises on degenerate systems (too few correspondences)
-        return Refinement(init, False, reason=f"odometry failed: {exc}", seconds=time.perf_counter() - start)
+        return init, 0.0, f"odometry failed: {exc}"
     T = result.transformation.numpy().astype(np.float64)
+    return T, float(result.fitness) / valid_b, ""
+
+
+def _icp_stage(
+    frame_a: Frame, frame_b: Frame, init: np.ndarray, method: str, config: RegisterConfig
+) -> tuple[np.ndarray, float, str]:
+    """(T_a_b, fitness at the finest scale, error message or '') of multi-scale point-to-plane / coloured ICP.
+
+    Frame b's cloud is the source, a's the target; at each voxel size v of ``refine_icp_voxels`` (coarse to
+    fine) correspondences lie within ``refine_icp_distance`` * v metres. Fitness: the fraction of b's
+    downsampled points with a correspondence at the finest scale.
+    """
+    reg = o3d.t.pipelines.registration
+    if method == "colored-icp":
+        estimation = reg.TransformationEstimationForColoredICP(float(config.refine_icp_lambda_geometric))
+    else:
+        estimation = reg.TransformationEstimationPointToPlane()
+    T = np.asarray(init, dtype=np.float64)
+    fitness = 0.0
+    iterations = list(config.refine_icp_iterations)
+    for level, voxel in enumerate(config.refine_icp_voxels):
+        colored = method == "colored-icp"
+        source, target = _CLOUDS.get(frame_b, config, voxel, colored), _CLOUDS.get(frame_a, config, voxel, colored)
+        if len(source.point.positions) < 10 or len(target.point.positions) < 10:
+            return init, 0.0, f"too few points at voxel {voxel} m"
+        n_iter = int(iterations[min(level, len(iterations) - 1)])
+        criteria = reg.ICPConvergenceCriteria(1e-6, 1e-6, n_iter)
+        try:
+            result = reg.icp(
+                source,
+                target,
+                float(config.refine_icp_distance * voxel),
+                o3d.core.Tensor(T),
+                estimation,
+                criteria,
+            )
+        except RuntimeError as exc:
+            return init, 0.0, f"ICP failed: {exc}"
+        T = result.transformation.numpy().astype(np.float64)
+        fitness = float(result.fitness)
+    return T, fitness, ""
+
+
+def refine_pose(
+    frame_a: Frame,
+    frame_b: Frame,
+    init_T_a_b: np.ndarray,
+    config: RegisterConfig,
+    bounds: tuple[float, float] | None = None,
+) -> Refinement:
+    """Refine ``T_a_b`` (points of b into a) from ``init_T_a_b`` with the stages of ``config.refine_method``.
+
+    Each stage (``refine_stages``) starts from the previous one's pose: Open3D tensor multi-scale RGB-D
+    odometry (``hybrid``, ``point-to-plane``) or multi-scale ICP (``icp``, ``colored-icp``). Frame b is Open3D's
+    source and a its target, so Open3D's source-to-target transformation is ``T_a_b``. Accepted when the last
+    stage's inlier fraction reaches ``config.refine_min_fitness`` and the pose moved by at most
+    ``bounds`` = (metres, degrees) from the initial one (default ``refine_max_translation``,
+    ``refine_max_rotation_deg``).
+    """
+    start = time.perf_counter()
+    init = np.asarray(init_T_a_b, dtype=np.float64)
+    max_m, max_deg = bounds if bounds is not None else (config.refine_max_translation, config.refine_max_rotation_deg)
+    T, fitness = init, 0.0
+    for stage in refine_stages(config.refine_method):
+        if stage in _ODOMETRY_METHODS:
+            T, fitness, error = _odometry_stage(frame_a, frame_b, T, stage, config)
+        else:
+            T, fitness, error = _icp_stage(frame_a, frame_b, T, stage, config)
+        if error:
+            return Refinement(init, False, reason=error, seconds=time.perf_counter() - start)
+        if not np.all(np.isfinite(T)):
+            return Refinement(
+                init, False, reason=f"{stage} returned a non-finite pose", seconds=time.perf_counter() - start
+            )
     seconds = time.perf_counter() - start
-    if not np.all(np.isfinite(T)):
-        return Refinement(init, False, reason="odometry returned a non-finite pose", seconds=seconds)
-    fitness = float(result.fitness) / valid_b
     delta = invert_pose(init) @ T
     moved_m, moved_deg = float(np.linalg.norm(delta[:3, 3])), float(rotation_angle_deg(delta[:3, :3]))
     problems = []
     if fitness < config.refine_min_fitness:
         problems.append(f"inlier fraction {fitness:.3f} < {config.refine_min_fitness}")
-    if moved_m > config.refine_max_translation:
-        problems.append(f"moved {moved_m:.3f} m > {config.refine_max_translation}")
-    if moved_deg > config.refine_max_rotation_deg:
-        problems.append(f"moved {moved_deg:.2f} deg > {config.refine_max_rotation_deg}")
+    if moved_m > max_m:
+        problems.append(f"moved {moved_m:.3f} m > {max_m}")
+    if moved_deg > max_deg:
+        problems.append(f"moved {moved_deg:.2f} deg > {max_deg}")
     if problems:
         return Refinement(
             init, False, fitness, moved_m, moved_deg, "refinement rejected: " + "; ".join(problems), seconds
@@ -295,39 +435,49 @@ class RefinedRegistration(PairwiseMethodBase):
         return [self._finish(a, b, r, g) for (a, b), r, g in zip(pairs, bases, guesses, strict=True)]
 
     def _finish(self, frame_a: Frame, frame_b: Frame, base: PairResult, guess: np.ndarray | None) -> EdgeEstimate:
+        """Refine and check the base method's pose; where that fails, refine and check ``guess`` instead.
+
+        The base pose is refined within the tight ``refine_max_*`` bounds (it should already be close). When
+        its refinement is rejected, or its pose fails the geometric check, and a guess is given, the guess is
+        refined within the looser ``refine_guess_max_*`` bounds (a motion guess can be several centimetres
+        off) and, when accepted and it passes the check, used instead (``fallback``).
+        """
         start = time.perf_counter()
         cfg = self.config
-        T = np.asarray(base.T_a_b, dtype=np.float64) if base.success else None
-        refined = fallback = False
-        fitness, refine_reason = float("nan"), ""
-        start_pose = T if T is not None else guess
-        if cfg.refine and start_pose is not None:
-            ref = refine_pose(frame_a, frame_b, start_pose, cfg)
-            fitness, refine_reason = ref.fitness, ref.reason
-            if ref.accepted:
-                T, refined, fallback = ref.T_a_b, True, T is None
-        extra = {"base_confidence": float(base.confidence), "refine_fitness": fitness, "refine_reason": refine_reason}
-
-        def failed(reason: str, quality: float = 0.0, residual: float = float("nan")) -> EdgeEstimate:
-            seconds = base.seconds + time.perf_counter() - start
-            return EdgeEstimate(PairResult.failed(reason, seconds), quality=quality, residual=residual, **extra)
-
-        if T is None:
-            reason = f"{base.reason}" + (f"; fallback {refine_reason}" if refine_reason else "")
-            return failed(reason or "registration failed")
-        ov = depth_overlap(frame_a, frame_b, T, self.tolerance, self.tolerance_rel, cfg.overlap_stride)
-        problems = []
-        if ov.overlap < cfg.min_overlap:
-            problems.append(f"depth overlap {ov.overlap:.3f} < {cfg.min_overlap}")
-        if not ov.residual <= cfg.max_residual:
-            problems.append(f"depth residual {ov.residual:.4f} m > {cfg.max_residual}")
-        if problems:
-            return failed("geometric check: " + "; ".join(problems), ov.overlap, ov.residual)
-        sigma = cfg.sigma_translation if refined else cfg.sigma_translation_unrefined
+        first = self._attempt(frame_a, frame_b, base.T_a_b if base.success else None, False)
+        best, second = first, None
+        if guess is not None and cfg.refine and not (first.passed and first.refined):
+            second = self._attempt(frame_a, frame_b, guess, True)
+            if second.passed and second.refined:
+                best = second
+        extra = {
+            "base_confidence": float(base.confidence),
+            "refine_fitness": best.fitness,
+            "refine_reason": best.refine_reason,
+        }
+        seconds = base.seconds + time.perf_counter() - start
+        if best.T is None or not best.passed:
+            reason = (base.reason or "registration failed") if best.T is None else best.check_reason
+            if first.refine_reason and best.T is not None:
+                reason += f"; {first.refine_reason}"
+            if second is not None:
+                reason += f"; from the motion guess: {second.refine_reason or second.check_reason}"
+            return EdgeEstimate(
+                PairResult.failed(reason, seconds), quality=best.quality, residual=best.residual, **extra
+            )
+        T = best.T
+        ov = best.overlap
+        assert ov is not None
+        sigma = cfg.sigma_translation if best.refined else cfg.sigma_translation_unrefined
         info = edge_information(ov.points_i, ov.points_j, T, sigma)
         if not _positive_definite(info):
-            return failed("degenerate geometry (information not positive definite)", ov.overlap, ov.residual)
-        confidence = fitness if refined else float(base.confidence)
+            return EdgeEstimate(
+                PairResult.failed("degenerate geometry (information not positive definite)", seconds),
+                quality=ov.overlap,
+                residual=ov.residual,
+                **extra,
+            )
+        confidence = best.fitness if best.refined else float(base.confidence)
         result = PairResult(
             T_a_b=T,
             success=True,
@@ -335,7 +485,50 @@ class RefinedRegistration(PairwiseMethodBase):
             information=info,
             seconds=base.seconds + time.perf_counter() - start,
         )
-        return EdgeEstimate(result, refined, fallback, ov.overlap, ov.residual, **extra)
+        return EdgeEstimate(result, best.refined, best.from_guess, ov.overlap, ov.residual, **extra)
+
+    def _attempt(self, frame_a: Frame, frame_b: Frame, start_pose: np.ndarray | None, from_guess: bool) -> _Attempt:
+        """Refine ``start_pose`` (when refinement is on) and run the geometric check on the result."""
+        cfg = self.config
+        out = _Attempt(from_guess=from_guess)
+        if start_pose is None:
+            return out
+        T = np.asarray(start_pose, dtype=np.float64)
+        if cfg.refine:
+            bounds = (cfg.refine_guess_max_translation, cfg.refine_guess_max_rotation_deg) if from_guess else None
+            ref = refine_pose(frame_a, frame_b, T, cfg, bounds=bounds)
+            out.fitness, out.refine_reason = ref.fitness, ref.reason
+            if ref.accepted:
+                T, out.refined = ref.T_a_b, True
+            elif from_guess:
+                return out  # an unrefined guess is no measurement
+        out.T = T
+        ov = depth_overlap(frame_a, frame_b, T, self.tolerance, self.tolerance_rel, cfg.overlap_stride)
+        out.overlap, out.quality, out.residual = ov, ov.overlap, ov.residual
+        problems = []
+        if ov.overlap < cfg.min_overlap:
+            problems.append(f"depth overlap {ov.overlap:.3f} < {cfg.min_overlap}")
+        if not ov.residual <= cfg.max_residual:
+            problems.append(f"depth residual {ov.residual:.4f} m > {cfg.max_residual}")
+        out.passed = not problems
+        out.check_reason = "geometric check: " + "; ".join(problems) if problems else ""
+        return out
+
+
+@dataclass
+class _Attempt:
+    """One pose hypothesis of ``RefinedRegistration._finish``: its refinement and geometric check."""
+
+    from_guess: bool
+    T: np.ndarray | None = None
+    refined: bool = False
+    fitness: float = float("nan")
+    refine_reason: str = ""
+    passed: bool = False
+    check_reason: str = ""
+    overlap: Any = None
+    quality: float = 0.0
+    residual: float = float("nan")
 
 
 # ------------------------------------------------------------------------------------------- results
@@ -466,8 +659,9 @@ def _check_config(config: RegisterConfig) -> None:
         raise ConfigError(f"register.intermediate: {config.intermediate!r} is not one of ('interpolate', 'odometry')")
     if config.keyframe_every < 1 or config.keyframe_max_gap < 1:
         raise ConfigError("register.keyframe_every and register.keyframe_max_gap must be >= 1")
-    if config.refine_method not in _ODOMETRY_METHODS:
-        raise ConfigError(f"register.refine_method: {config.refine_method!r} is not one of {tuple(_ODOMETRY_METHODS)}")
+    refine_stages(config.refine_method)
+    if not config.refine_icp_voxels or min(config.refine_icp_voxels) <= 0 or config.refine_icp_distance <= 0:
+        raise ConfigError("register.refine_icp_voxels must be non-empty and positive, refine_icp_distance > 0")
     if config.refine_width < 16 or not config.refine_iterations:
         raise ConfigError("register.refine_width must be >= 16 and register.refine_iterations non-empty")
     if min(config.sigma_translation, config.sigma_translation_unrefined, config.bridge_sigma_translation) <= 0:

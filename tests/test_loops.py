@@ -258,3 +258,31 @@ def test_verify_reports_failed_registrations(sequence: Sequence) -> None:
     assert [e.accepted for e in edges] == [False, False]
     assert edges[0].reason == "registration failed: no luck" and np.array_equal(edges[0].T_i_j, np.eye(4))
     assert progress == [(1, 2), (2, 2)]
+
+
+def test_verify_refines_the_estimate_where_the_method_fails(loop: SyntheticSequence, sequence: Sequence) -> None:
+    """A refined method whose base always fails: the loop is found only by refining the estimate's relative
+    pose (here the true one, moved 4 cm and 2 deg as drift would)."""
+    from recon.config import RegisterConfig
+    from recon.register import RefinedRegistration
+
+    class Failing:
+        name = "failing"
+
+        def register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+            return PairResult.failed("no luck")
+
+    truth = relative_pose(loop.poses[0], loop.poses[133])
+    drifted = loop.poses[[0, 133]].copy()
+    drifted[1] = drifted[1] @ make_pose(so3_exp(np.radians(2.0) * np.array([0.0, 1.0, 0.0])), np.zeros(3))
+    drifted[1, :3, 3] += [0.04, 0.0, 0.0]
+    ids = np.array([0, 133])
+    method = RefinedRegistration(Failing(), RegisterConfig())
+    (guessed,) = verify_candidates(sequence, [(0, 133)], method, drifted, LoopConfig(), keyframe_ids=ids)
+    assert guessed.accepted, guessed.reason
+    dt, dr = pose_error(guessed.T_i_j, truth)
+    assert dt < 0.005 and dr < 0.3, (dt, dr)
+    assert guessed.estimate_translation > 0.02  # it corrects the drifted estimate
+    off = LoopConfig(guess_from_estimate=False)
+    (plain,) = verify_candidates(sequence, [(0, 133)], method, drifted, off, keyframe_ids=ids)
+    assert not plain.accepted and "no luck" in plain.reason

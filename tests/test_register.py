@@ -1,0 +1,133 @@
+"""The register stage's refinement: chained odometry / ICP stages, and the fallback to the motion guess.
+
+Frames come from the synthetic room (``recon.synthetic``, 320 x 240, exact poses), so each refined pose is
+compared with the true relative pose ``T_a_b = inv(T_world_a) T_world_b``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recon.config import RegisterConfig
+from recon.errors import ConfigError
+from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp
+from recon.pairwise.base import PairwiseMethodBase
+from recon.register import RefinedRegistration, refine_pose, refine_stages
+from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
+from recon.types import Frame, PairResult
+
+GAP = 4  # frames between the two frames of a pair (about 8 cm and 3 deg of motion)
+
+
+@pytest.fixture(scope="module")
+def room() -> SyntheticSequence:
+    return render_sequence(SyntheticConfig(n_frames=GAP + 1, width=320, height=240))
+
+
+@pytest.fixture(scope="module")
+def pair(room: SyntheticSequence) -> tuple[Frame, Frame, np.ndarray]:
+    seq = room.to_sequence()
+    return seq[0], seq[GAP], invert_pose(room.poses[0]) @ room.poses[GAP]
+
+
+def pose_error(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two poses."""
+    d = invert_pose(truth) @ T
+    return float(np.linalg.norm(d[:3, 3])), float(rotation_angle_deg(d[:3, :3]))
+
+
+def perturbed(T: np.ndarray, metres: float, degrees: float) -> np.ndarray:
+    """``T`` moved by ``metres`` along a fixed direction and rotated by ``degrees`` about a fixed axis."""
+    axis = np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5])
+    direction = np.array([0.6, 0.0, -0.8])
+    return T @ make_pose(so3_exp(np.radians(degrees) * axis), metres * direction)
+
+
+def test_refine_stages_parse_and_reject_unknown_names() -> None:
+    assert refine_stages("hybrid") == ["hybrid"]
+    assert refine_stages("point-to-plane+icp") == ["point-to-plane", "icp"]
+    with pytest.raises(ConfigError, match="refine_method"):
+        refine_stages("hybrid+nope")
+    with pytest.raises(ConfigError, match="refine_method"):
+        refine_stages("")
+
+
+@pytest.mark.parametrize("method", ["hybrid", "icp", "colored-icp", "point-to-plane+icp", "hybrid+icp"])
+def test_each_refinement_recovers_the_true_pose_from_a_perturbed_start(
+    pair: tuple[Frame, Frame, np.ndarray], method: str
+) -> None:
+    frame_a, frame_b, truth = pair
+    start = perturbed(truth, 0.02, 1.5)
+    assert pose_error(start, truth)[0] > 0.019
+    ref = refine_pose(frame_a, frame_b, start, RegisterConfig(refine_method=method))
+    assert ref.accepted, ref.reason
+    metres, degrees = pose_error(ref.T_a_b, truth)
+    # ICP on 2 cm voxels of 160-pixel-wide clouds is biased by a few millimetres on this room.
+    assert metres < 0.006 and degrees < 0.3, (method, metres, degrees)
+    assert ref.fitness > 0.8
+
+
+def test_icp_stages_start_from_the_previous_stage(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """ICP alone from 8 cm off diverges or stalls beyond its correspondence distance; after odometry it
+    finishes the job."""
+    frame_a, frame_b, truth = pair
+    start = np.eye(4)  # about 8 cm and 3 deg from the truth
+    alone = refine_pose(frame_a, frame_b, start, RegisterConfig(refine_method="icp"), bounds=(1.0, 90.0))
+    chained = refine_pose(frame_a, frame_b, start, RegisterConfig(refine_method="hybrid+icp"), bounds=(1.0, 90.0))
+    assert chained.accepted, chained.reason
+    assert pose_error(chained.T_a_b, truth)[0] < 0.006
+    assert not alone.accepted or pose_error(alone.T_a_b, truth)[0] > pose_error(chained.T_a_b, truth)[0]
+
+
+class _Fixed(PairwiseMethodBase):
+    """A pairwise method that always answers the same pose (a stand-in for a wrong learned estimate)."""
+
+    name = "fixed"
+
+    def __init__(self, T: np.ndarray, success: bool = True) -> None:
+        self.T, self.success = T, success
+
+    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+        if not self.success:
+            return PairResult.failed("no correspondences")
+        return PairResult(self.T, True, confidence=0.9, information=np.eye(6))
+
+
+def test_a_wrong_base_pose_falls_back_to_refining_the_motion_guess(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """The base pose is 15 cm off: its refinement moves too far (rejected) and the unrefined pose fails the
+    depth check. Refining the motion guess (the identity here, 8 cm off) succeeds and is used."""
+    frame_a, frame_b, truth = pair
+    wrong = perturbed(truth, 0.15, 8.0)
+    method = RefinedRegistration(_Fixed(wrong), RegisterConfig(refine_method="hybrid+icp"))
+    without_guess = method.estimate_many([(frame_a, frame_b)])[0]
+    assert not without_guess.success
+    with_guess = method.estimate_many([(frame_a, frame_b)], [np.eye(4)])[0]
+    assert with_guess.success, with_guess.result.reason
+    assert with_guess.refined and with_guess.fallback
+    metres, degrees = pose_error(with_guess.result.T_a_b, truth)
+    assert metres < 0.006 and degrees < 0.3
+    assert np.linalg.eigvalsh(with_guess.result.information)[0] > 0
+
+
+def test_a_good_base_pose_is_kept_and_the_guess_not_used(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    frame_a, frame_b, truth = pair
+    method = RefinedRegistration(_Fixed(perturbed(truth, 0.01, 0.5)), RegisterConfig())
+    estimate = method.estimate_many([(frame_a, frame_b)], [perturbed(truth, 0.2, 10.0)])[0]
+    assert estimate.success and estimate.refined and not estimate.fallback
+    assert pose_error(estimate.result.T_a_b, truth)[0] < 0.004
+
+
+def test_a_failed_base_method_uses_the_guess_and_reports_both_reasons(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    frame_a, frame_b, truth = pair
+    method = RefinedRegistration(_Fixed(np.eye(4), success=False), RegisterConfig())
+    estimate = method.estimate_many([(frame_a, frame_b)], [np.eye(4)])[0]
+    assert estimate.success and estimate.fallback
+    assert pose_error(estimate.result.T_a_b, truth)[0] < 0.004
+    # A guess far outside the bounds of refine_guess_max_translation cannot rescue it.
+    tight = RegisterConfig(refine_guess_max_translation=0.01)
+    failed = RefinedRegistration(_Fixed(np.eye(4), success=False), tight).estimate_many(
+        [(frame_a, frame_b)], [np.eye(4)]
+    )[0]
+    assert not failed.success
+    assert "no correspondences" in failed.result.reason and "motion guess" in failed.result.reason
