@@ -160,6 +160,29 @@ def ate(
     )
 
 
+def view_alignment(gt: Trajectory, est: Trajectory, view_depth: float = 1.5, max_dt: float = 0.02) -> np.ndarray:
+    """(4, 4) rigid alignment of ``est``'s world frame onto ``gt``'s that counts orientation, for comparing meshes.
+
+    ``umeyama_alignment`` (no scale) on four points of every matched pose (``associate``): the camera centre and
+    three points ``view_depth`` metres in front of it, mapped into each world. The ATE's alignment uses camera
+    centres only, which leaves the rotation undetermined for a short, nearly straight trajectory
+    (tum-fr1-desk-9: 30 degrees off): fine for the ATE, but a mesh 1-3 m away then lands far from its reference.
+    Raises ValueError when no poses match.
+    """
+    gi, ei = associate(gt.timestamps, est.timestamps, max_dt)
+    if len(gi) == 0:
+        raise ValueError(f"no ground-truth and estimated timestamps within {max_dt} s of each other")
+    view = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, view_depth], [0.5, 0.0, view_depth], [0.0, 0.5, view_depth]])
+
+    def points(poses: np.ndarray) -> np.ndarray:
+        return (np.einsum("nij,kj->nki", poses[:, :3, :3], view) + poses[:, None, :3, 3]).reshape(-1, 3)
+
+    R, t, _ = umeyama_alignment(points(est.poses[ei]), points(gt.poses[gi]))
+    align = np.eye(4)
+    align[:3, :3], align[:3, 3] = R, t
+    return align
+
+
 @dataclass
 class RpeResult:
     """Relative pose error: translation in metres, rotation in degrees, over ``count`` pose pairs.

@@ -17,6 +17,7 @@ from recon.evaluate import (
     rpe,
     translation_error_cm,
     umeyama_alignment,
+    view_alignment,
 )
 from recon.geometry import make_pose, quaternion_to_matrix, so3_exp
 from recon.types import Trajectory
@@ -103,6 +104,17 @@ def test_ate_of_rigidly_moved_copy_is_zero() -> None:
     assert result.rmse < 1e-9 and result.max < 1e-9
     assert result.matched == len(gt)
     assert np.allclose(result.alignment @ T, np.eye(4), atol=1e-9)  # maps the estimate back onto gt
+
+
+def test_view_alignment_recovers_the_rotation_of_a_straight_path() -> None:
+    # Camera centres on a line: the ATE's position-only fit cannot tell a rotation about the line; the
+    # view alignment, which also sees where the cameras look, recovers it exactly.
+    gt = line_trajectory(10, step=0.01)
+    T = make_pose(so3_exp(np.array([0.7, 0.0, 0.0])) @ rot_z(20.0), [1.0, 2.0, -0.5])
+    est = transformed(gt, T)
+    assert np.allclose(view_alignment(gt, est) @ T, np.eye(4), atol=1e-9)
+    with pytest.raises(ValueError, match="no ground-truth"):
+        view_alignment(gt, Trajectory(gt.timestamps + 100.0, est.poses))
 
 
 def test_ate_constant_offset_without_alignment() -> None:

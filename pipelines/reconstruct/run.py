@@ -31,14 +31,13 @@ from typing import Any
 import numpy as np
 
 import recon
-from recon.evaluate import associate, ate, rotation_error_deg, rpe, umeyama_alignment
+from recon.evaluate import ate, rotation_error_deg, rpe, view_alignment
 from recon.io import open_sequence
 from recon.io.atomic import atomic_write_text
 from recon.io.mesh import read_mesh
 from recon.io.trajectory import read_trajectory
 from recon.meshmetrics import mesh_accuracy_completeness
 from recon.synthetic import SyntheticConfig, render_sequence, sample_surface, write_synthetic
-from recon.types import Trajectory
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
@@ -86,9 +85,6 @@ DEFAULT_OPEN3D_PYTHON = Path("/work/o3d19-venv/bin/python")
 """The open3d 0.19 environment (see README.md for how to create it); ``--open3d-python`` to change."""
 GT_REFERENCE = "gt_poses_mesh"
 """Name of the mesh reference made by the gt-poses variant."""
-VIEW_DEPTH_M = 1.5
-VIEW_POINTS = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, VIEW_DEPTH_M], [0.5, 0.0, VIEW_DEPTH_M], [0.0, 0.5, VIEW_DEPTH_M]])
-"""Camera-frame points (metres) of the ``view`` alignment: the camera centre and three points 1.5 m in front."""
 
 SYNTHETIC_CONFIG = SyntheticConfig(n_frames=120, width=320, height=240)
 MESH_THRESHOLD_M = 0.05
@@ -221,32 +217,11 @@ def _references(sequence: Path, observed: np.ndarray | None) -> dict[str, np.nda
     return {"observed_surface": observed, "full_surface": full}
 
 
-def view_alignment(gt: Trajectory, est: Trajectory) -> np.ndarray:
-    """(4, 4) rigid alignment of ``est``'s world frame onto ``gt``'s from the viewed space, orientation included.
-
-    ``recon.evaluate.umeyama_alignment`` (no scale) on ``VIEW_POINTS`` of every matched pose (camera centre and
-    three points 1.5 m in front of it) mapped into each world. The ATE's alignment uses camera centres only, which
-    leaves the rotation undetermined for a short, nearly straight trajectory (tum-fr1-desk-9: 30 degrees off):
-    fine for the ATE, but the mesh, 1-3 m away, then lands far from the reference.
-    """
-    gi, ei = associate(gt.timestamps, est.timestamps)
-    if len(gi) == 0:
-        raise ValueError("no ground-truth and estimated timestamps in common")
-
-    def points(poses: np.ndarray) -> np.ndarray:
-        return (np.einsum("nij,kj->nki", poses[:, :3, :3], VIEW_POINTS) + poses[:, None, :3, 3]).reshape(-1, 3)
-
-    R, t, _ = umeyama_alignment(points(est.poses[ei]), points(gt.poses[gi]))
-    align = np.eye(4)
-    align[:3, :3], align[:3, 3] = R, t
-    return align
-
-
 def _trajectory_metrics(row: RunRow, sequence: Path, run_dir: Path) -> dict[str, np.ndarray]:
     """SE(3) and Sim(3) ATE (and, where the report had none, RPE over 1 frame) from ``run_dir/trajectory.tum``.
 
     Returns the rigid alignments (4, 4) that map the run's world frame onto the ground truth's: ``ate`` (the SE(3)
-    ATE's, camera centres only) and ``view`` (``view_alignment``).
+    ATE's, camera centres only) and ``view`` (``recon.evaluate.view_alignment``).
     """
     gt = open_sequence(sequence).ground_truth
     est = read_trajectory(run_dir / "trajectory.tum")
