@@ -21,12 +21,12 @@ import numpy as np
 import torch
 
 from recon.config import Config, ModelConfig
-from recon.geometry import relative_pose, rotation_angle_deg
+from recon.geometry import relative_pose
 from recon.io.checkpoint import load_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel, model_from_checkpoint
 from recon.model.losses import render_losses
 from recon.model.network import ARCHITECTURE_FIELDS
-from recon.train import FrameCache, TrainProgress, train
+from recon.train import FrameCache, TrainProgress, pose_errors, train
 from recon.types import Sequence
 
 __all__ = ["AdaptResult", "adapt_model", "evaluation_pairs", "evaluate_model"]
@@ -106,9 +106,9 @@ def evaluate_model(
             sums[k] = sums.get(k, 0.0) + v
         gi, gj = sequence.gt_pose(i), sequence.gt_pose(j)
         if gi is not None and gj is not None:
-            T, gt = out.T_a_b[0].cpu().numpy(), relative_pose(gi, gj)
-            rot.append(float(rotation_angle_deg(T[:3, :3] @ gt[:3, :3].T)))
-            trans.append(float(np.linalg.norm(T[:3, 3] - gt[:3, 3])))
+            r, t = pose_errors(out.T_a_b[0].cpu().numpy(), relative_pose(gi, gj))
+            rot.append(r)
+            trans.append(t)
     model.train(was_training)
     result = {k: v / len(pairs) for k, v in sums.items()}
     if rot:

@@ -526,20 +526,21 @@ def _check(
 def _information(method_information: np.ndarray, overlap: OverlapResult, T_i_j: np.ndarray) -> np.ndarray:
     """(6, 6) information of ``T_i_j``: the method's when symmetric positive definite, else the overlap's
     point-to-point correspondences' (``correspondence_information``), else zeros."""
-    if _positive_definite(method_information):
+    if positive_definite(method_information):
         return 0.5 * (method_information + method_information.T)
     if overlap.n_agree >= 3:
         info, _ = correspondence_information(overlap.points_i, overlap.points_j, T_i_j)
-        if _positive_definite(info):
+        if positive_definite(info):
             return 0.5 * (info + info.T)
     return np.zeros((6, 6))
 
 
-def _positive_definite(M: np.ndarray) -> bool:
+def positive_definite(M: np.ndarray, tol: float = 0.0) -> bool:
+    """Whether M is a finite (6, 6) matrix whose symmetric part has all eigenvalues above ``tol``."""
     M = np.asarray(M, dtype=np.float64)
     if M.shape != (6, 6) or not np.all(np.isfinite(M)):
         return False
-    return bool(np.linalg.eigvalsh(0.5 * (M + M.T))[0] > 0)
+    return bool(np.linalg.eigvalsh(0.5 * (M + M.T))[0] > tol)
 
 
 def _estimate_disagreement(

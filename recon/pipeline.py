@@ -429,8 +429,8 @@ class _Run:
             if kind == "none":
                 base = make_method(reg.method)
             elif kind == "random-init":
-                _set_torch_threads(self.config.run.num_threads)
-                base = make_method("learned", random_init=True, seed=model.seed, config=model)
+                threads = self.config.run.num_threads
+                base = make_method("learned", random_init=True, seed=model.seed, config=model, num_threads=threads)
             else:
                 threads = self.config.run.num_threads
                 base = make_method("learned", checkpoint=path, num_threads=threads, **_model_options(model))
@@ -601,10 +601,7 @@ class _Run:
         optimized: OptimizeResult = self.get("optimize")
         _, fuse_stats = self.get("fuse")
         export = self.get("export")
-        entries = self.rundir.read_state()["stages"]
-        timings = {
-            s.name: float(entries.get(s.name, {}).get("seconds", 0.0)) for s in self.records if s.status != "skipped"
-        }
+        timings = {s.name: s.seconds for s in self.records if s.status != "skipped"}
         pipeline_seconds = sum(v for k, v in timings.items() if k != "train")
         loop_rows = optimized.loops
         kept = sum(bool(r["accepted"]) for r in loop_rows)
@@ -716,14 +713,6 @@ def _model_options(model: ModelConfig) -> dict[str, Any]:
 
     defaults = dataclasses.asdict(ModelConfig())
     return {k: v for k, v in dataclasses.asdict(model).items() if v != defaults[k] and k not in ARCHITECTURE_FIELDS}
-
-
-def _set_torch_threads(threads: int) -> None:
-    """``torch.set_num_threads`` (process-wide) when ``threads`` > 0."""
-    if threads > 0:
-        import torch
-
-        torch.set_num_threads(threads)
 
 
 def _file_fingerprint(path: Path) -> str:

@@ -31,7 +31,7 @@ import open3d as o3d
 from recon.config import LoopConfig, RegisterConfig
 from recon.errors import ConfigError, InputError
 from recon.geometry import backproject, invert_pose, make_pose, rotation_angle_deg, so3_exp, so3_log
-from recon.loops import appearance_descriptor, depth_overlap
+from recon.loops import appearance_descriptor, depth_overlap, positive_definite
 from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
 from recon.types import Frame, PairResult, Sequence
 
@@ -371,10 +371,6 @@ def edge_information(points_i: np.ndarray, points_j: np.ndarray, T_i_j: np.ndarr
     return 0.5 * (out + out.T)
 
 
-def _positive_definite(M: np.ndarray) -> bool:
-    return bool(M.shape == (6, 6) and np.all(np.isfinite(M)) and np.linalg.eigvalsh(M)[0] > 1e-9)
-
-
 @dataclass
 class EdgeEstimate:
     """A registered, refined and checked pair: ``result`` (a ``PairResult``, ``T_a_b``) plus how it came about.
@@ -470,7 +466,7 @@ class RefinedRegistration(PairwiseMethodBase):
         assert ov is not None
         sigma = cfg.sigma_translation if best.refined else cfg.sigma_translation_unrefined
         info = edge_information(ov.points_i, ov.points_j, T, sigma)
-        if not _positive_definite(info):
+        if not positive_definite(info, tol=1e-9):
             return EdgeEstimate(
                 PairResult.failed("degenerate geometry (information not positive definite)", seconds),
                 quality=ov.overlap,

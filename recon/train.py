@@ -137,6 +137,12 @@ def _validation_pairs(sequences: list[Sequence], gap: int, count: int) -> list[t
     return [pairs[k] for k in np.linspace(0, len(pairs) - 1, count).round().astype(int)]
 
 
+def pose_errors(T_a_b: np.ndarray, gt_a_b: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in metres) of an estimated ``T_a_b`` (4, 4) against the truth."""
+    rot = float(rotation_angle_deg(T_a_b[:3, :3] @ gt_a_b[:3, :3].T))
+    return rot, float(np.linalg.norm(T_a_b[:3, 3] - gt_a_b[:3, 3]))
+
+
 def validate(
     model: RegistrationModel, sequences: list[Sequence], pairs: list[tuple[int, int, int]], device: torch.device
 ) -> dict[str, float]:
@@ -150,10 +156,10 @@ def validate(
     with torch.no_grad():
         for s, i, j in pairs:
             out = model(*frames.batch([(s, i, j)], device), stage="test", generator=torch.Generator().manual_seed(0))
-            T = out.T_a_b[0].cpu().numpy()
             gt = relative_pose(sequences[s].gt_pose(i), sequences[s].gt_pose(j))
-            rot.append(float(rotation_angle_deg(T[:3, :3] @ gt[:3, :3].T)))
-            trans.append(float(np.linalg.norm(T[:3, 3] - gt[:3, 3])))
+            r, t = pose_errors(out.T_a_b[0].cpu().numpy(), gt)
+            rot.append(r)
+            trans.append(t)
     model.train(was_training)
     r, t = np.array(rot), np.array(trans)
     return {

@@ -27,7 +27,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -203,7 +203,6 @@ class RunDir:
         stage_fingerprint: str,
         outputs: list[Path],
         seconds: float,
-        extra: Mapping[str, Any] | None = None,
     ) -> None:
         """Record ``stage`` as finished: call after all its ``outputs`` are written. The state is written last."""
         self._require_lock()
@@ -213,7 +212,6 @@ class RunDir:
             "outputs": {self._relative(p): sha256_file(p) for p in outputs},
             "seconds": float(seconds),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            **(dict(extra) if extra else {}),
         }
         write_json(self.state_path, state)
 
@@ -277,12 +275,6 @@ class RunDir:
         path = self.path / name
         atomic_write_text(path, text)
         return path
-
-    def iter_outputs(self, stage: str) -> Iterator[Path]:
-        """The recorded outputs of ``stage`` (nothing when it is not recorded)."""
-        entry = self.stage_entry(stage) or {}
-        for name in entry.get("outputs", {}):
-            yield self.path / name
 
 
 def _read_holder(fd: int) -> str:

@@ -65,14 +65,20 @@ class LearnedRegistration(PairwiseMethodBase):
 
     @classmethod
     def from_random_init(
-        cls, seed: int = 0, config: ModelConfig | None = None, device: str = "cpu", batch_size: int = 1, **options: Any
+        cls,
+        seed: int = 0,
+        config: ModelConfig | None = None,
+        device: str = "cpu",
+        batch_size: int = 1,
+        num_threads: int = 0,
+        **options: Any,
     ) -> LearnedRegistration:
         """The untrained network (random weights from ``seed``): the paper's and our baseline."""
         cfg = config if config is not None else ModelConfig()
         cfg = ModelConfig(**{**cfg.__dict__, **options})
         torch.manual_seed(seed)
         self = cls.__new__(cls)
-        self._setup(RegistrationModel(cfg), device, batch_size, 0)
+        self._setup(RegistrationModel(cfg), device, batch_size, num_threads)
         self.checkpoint = f"random-init:{seed}"
         return self
 
