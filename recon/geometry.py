@@ -10,6 +10,11 @@ import numpy as np
 from recon.types import Intrinsics
 
 
+def nearest_indices(src: int, dst: int) -> np.ndarray:
+    """(dst,) source pixel of each destination pixel under the pixel-centre convention of ``Intrinsics.scaled``."""
+    return np.clip(np.floor((np.arange(dst) + 0.5) * src / dst), 0, src - 1).astype(np.int64)
+
+
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(4, 4) pose from rotation R (3, 3) and translation t (3,)."""
     T = np.eye(4)

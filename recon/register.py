@@ -30,7 +30,7 @@ import open3d as o3d
 
 from recon.config import LoopConfig, RegisterConfig
 from recon.errors import ConfigError, InputError
-from recon.geometry import backproject, invert_pose, make_pose, rotation_angle_deg, so3_exp, so3_log
+from recon.geometry import backproject, invert_pose, make_pose, nearest_indices, rotation_angle_deg, so3_exp, so3_log
 from recon.loops import appearance_descriptor, depth_overlap, positive_definite
 from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
 from recon.types import Frame, PairResult, Sequence
@@ -167,9 +167,7 @@ def _subsample(frame: Frame, scale: float, depth_max: float) -> tuple[np.ndarray
     h0, w0 = depth.shape
     if scale != 1.0:
         w, h = max(int(round(w0 * scale)), 8), max(int(round(h0 * scale)), 8)
-        rows = np.clip(np.floor((np.arange(h) + 0.5) * h0 / h), 0, h0 - 1).astype(np.int64)
-        cols = np.clip(np.floor((np.arange(w) + 0.5) * w0 / w), 0, w0 - 1).astype(np.int64)
-        depth = depth[np.ix_(rows, cols)]
+        depth = depth[np.ix_(nearest_indices(h0, h), nearest_indices(w0, w))]
         color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
         intr = intr.scaled(w, h)
     depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= depth_max), depth, np.float32(0.0))

@@ -5,12 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from recon.geometry import nearest_indices
 from recon.types import Intrinsics
-
-
-def nearest_indices(src: int, dst: int) -> np.ndarray:
-    """(dst,) source pixel of each destination pixel under the pixel-centre convention of ``Intrinsics.scaled``."""
-    return np.clip(np.floor((np.arange(dst) + 0.5) * src / dst), 0, src - 1).astype(np.int64)
 
 
 def resize_frame(
