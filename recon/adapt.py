@@ -29,7 +29,7 @@ from recon.model.network import ARCHITECTURE_FIELDS
 from recon.train import FrameCache, TrainProgress, pose_errors, train
 from recon.types import Sequence
 
-__all__ = ["AdaptResult", "adapt_model", "evaluation_pairs", "evaluate_model"]
+__all__ = ["AdaptResult", "adapt_model", "evaluation_pairs", "evaluate_model", "loss_gain"]
 
 logger = logging.getLogger(__name__)
 
@@ -42,6 +42,8 @@ class AdaptResult:
     before / after: ``evaluate_model`` of the starting and the adapted model on the same ``pairs``
     ((i, j) frame indices): mean losses (``rgb`` L1 on [0, 1], ``depth`` L1 metres, ``corr`` weighted
     residual m^2, ``total``) and, with ground truth, median rotation (degrees) / translation (metres) error.
+    adopted: the adapted weights lowered ``total`` by ``train.adopt_min_gain`` (else registration keeps
+    ``init``).
     """
 
     model_path: str
@@ -52,6 +54,7 @@ class AdaptResult:
     after: dict[str, float] = field(default_factory=dict)
     final_losses: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
+    adopted: bool = True
 
     def to_meta(self) -> dict[str, Any]:
         return asdict(self)
@@ -142,6 +145,8 @@ def adapt_model(
     )
     after_model = model_from_checkpoint(load_checkpoint(trained.model_path, MODEL_VERSION))
     after = evaluate_model(after_model, sequence, pairs, mcfg.seed)
+    gain = loss_gain(before, after)
+    adopted = gain is None or gain >= config.train.adopt_min_gain
     result = AdaptResult(
         model_path=str(trained.model_path),
         init=str(init_checkpoint) if init_checkpoint is not None else "random-init",
@@ -151,9 +156,24 @@ def adapt_model(
         after=after,
         final_losses=trained.final_losses,
         seconds=time.perf_counter() - start,
+        adopted=adopted,
     )
     logger.info("adapted the model for %d steps: %s -> %s", trained.steps, before, after)
+    if not adopted:
+        logger.info(
+            "adapted weights not adopted: the evaluation loss fell by %.1f%% (train.adopt_min_gain %.1f%%)",
+            100 * gain,
+            100 * config.train.adopt_min_gain,
+        )
     return result
+
+
+def loss_gain(before: dict[str, float], after: dict[str, float]) -> float | None:
+    """Fraction by which the mean evaluation loss ``total`` fell from ``before`` to ``after`` (negative: it
+    rose), or None without evaluation pairs."""
+    if "total" not in before or "total" not in after or before["total"] <= 0:
+        return None
+    return (before["total"] - after["total"]) / before["total"]
 
 
 def _initial_model(mcfg: ModelConfig, init_checkpoint: Path | None, seed: int) -> RegistrationModel:

@@ -44,6 +44,14 @@ class InputConfig:
     stop: int = -1
     """First frame and one past the last frame to use; -1 = to the end."""
     step: int = 1
+    color_registration: str = "auto"
+    """Colour-to-depth registration (``recon.colorreg``). ``auto``: fitted on ``color_registration_frames``
+    frames and applied when it lines colour edges up with depth edges clearly better than the recording as
+    stored (7-Scenes, whose Kinect v1 colour was never registered: yes; SUN3D, TUM, synthetic: no); ``off``;
+    or ``scale,shift_x,shift_y,baseline_x`` (pixels, metres) to apply those numbers. Measured on RedKitchen
+    (1000 frames, train.steps=0): ATE 4.40 -> 4.09 cm, trajectory scale 1.039 -> 0.999 (Sim(3) fit)."""
+    color_registration_frames: int = 8
+    """``auto``: frames, spread evenly over the sequence, the registration is fitted on."""
     color_topic: str = ""
     """MCAP: the colour image topic; empty = the one colour image topic the recording has."""
     depth_topic: str = ""
@@ -129,6 +137,12 @@ class TrainConfig:
     steps: int = 100
     """The default is the budget of ``recon run``'s train stage (fine-tuning the shipped model on the sequence
     itself); ``configs/cpu.yaml`` (3,500) and ``configs/paper.yaml`` (200,000, the paper's) train from scratch."""
+    adopt_min_gain: float = 0.02
+    """``recon run``: the adapted weights replace the starting ones for registration only when they lower the
+    mean test-time loss of the evaluation pairs (``total``, no ground truth) by at least this fraction; else the
+    report says why they were not adopted. Measured (100 steps): the loss fell 0.2-1.0% on the benchmark's
+    real sequences, and the adapted weights never lowered ATE; on SUN3D fragment-1 they raised it from 2.5 to
+    4.7 cm (a wrong first pose that slides along the room's planes)."""
     batch_size: int = 2
     """Pairs per step (the paper: 8, in ``configs/paper.yaml``)."""
     lr: float = 1e-4

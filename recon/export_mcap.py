@@ -146,7 +146,7 @@ def _reopen(run_dir: Path, sequence_path: str | os.PathLike | None, report: dict
             )
             return None
         sequence_path = source
-    sequence, _ = prepare_sequence(Path(sequence_path), config)
+    sequence = prepare_sequence(Path(sequence_path), config).sequence
     return sequence
 
 

@@ -46,7 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from recon.config import Config, ModelConfig, config_dict, to_yaml
+from recon.colorreg import ColorRegistration, estimate_color_registration, register_color
+from recon.config import Config, InputConfig, ModelConfig, config_dict, to_yaml
 from recon.errors import ConfigError, ReconError
 from recon.fuse import fuse_frames
 from recon.graph import LoopsResult, OptimizeResult, detect_loops, optimize_segments
@@ -61,6 +62,7 @@ __all__ = [
     "RunResult",
     "StageRecord",
     "canonical_mesh",
+    "PreparedSequence",
     "prepare_sequence",
     "run_pipeline",
     "sequence_fingerprint",
@@ -129,20 +131,34 @@ def run_pipeline(
     config = config if config is not None else Config()
     if force is not None and force not in STAGES:
         raise ConfigError(f"--force {force}: not a stage (stages: {', '.join(STAGES)})")
-    prepared, input_failures = prepare_sequence(sequence, config)
+    prepared = prepare_sequence(sequence, config)
     with RunDir(out_dir) as rundir:
-        return _Run(rundir, prepared, input_failures, config, force, progress).run()
+        return _Run(rundir, prepared, config, force, progress).run()
 
 
 # ------------------------------------------------------------------------------------------------ input
 
 
-def prepare_sequence(source: str | os.PathLike | Sequence, config: Config) -> tuple[Sequence, list[dict[str, Any]]]:
+@dataclass
+class PreparedSequence:
+    """The sequence as the stages read it, and what preparing it found.
+
+    failures: report entries (frames dropped for repeated timestamps). color_registration: the fitted
+    ``recon.colorreg`` estimate (``as_dict``; given numbers: ``{"given": True, ...}``), or None when off.
+    """
+
+    sequence: Sequence
+    failures: list[dict[str, Any]]
+    color_registration: dict[str, Any] | None
+
+
+def prepare_sequence(source: str | os.PathLike | Sequence, config: Config) -> PreparedSequence:
     """Open ``source`` with the ``input`` section applied and check that it can be reconstructed.
 
-    Applies ``input.start/stop/step`` (frame selection) and ``input.depth_max`` (farther depth becomes invalid).
-    Frames whose timestamp does not increase (duplicates) are dropped and reported. Raises ReconError for a
-    sequence with fewer than two frames left.
+    Applies ``input.start/stop/step`` (frame selection), ``input.depth_max`` (farther depth becomes invalid)
+    and ``input.color_registration`` (colour resampled onto the depth pixels). Frames whose timestamp does
+    not increase (duplicates) are dropped and reported. Raises ReconError for a sequence with fewer than two
+    frames left, ConfigError for a malformed ``input.color_registration``.
     """
     cfg = config.input
     if isinstance(source, Sequence):
@@ -170,7 +186,40 @@ def prepare_sequence(source: str | os.PathLike | Sequence, config: Config) -> tu
     sequence, failures = _drop_repeated_timestamps(sequence)
     if len(sequence) < 2:
         raise ReconError(f"{name}: {len(sequence)} frame; a reconstruction needs at least 2 frames")
-    return sequence, failures
+    registration, record = _color_registration(sequence, cfg)
+    if not registration.is_identity:
+        sequence = _register_colors(sequence, registration)
+    return PreparedSequence(sequence, failures, record)
+
+
+def _color_registration(sequence: Sequence, cfg: InputConfig) -> tuple[ColorRegistration, dict[str, Any] | None]:
+    """(registration to apply, report record) for ``input.color_registration``."""
+    mode = str(cfg.color_registration).strip()
+    if mode.lower() in ("off", "false", "none", ""):  # YAML reads a bare `off` as False
+        return ColorRegistration(), None
+    if mode != "auto":
+        try:
+            registration = ColorRegistration(*(float(v) for v in mode.split(",")))
+        except (TypeError, ValueError):
+            raise ConfigError(
+                f"input.color_registration: {mode!r} is not 'auto', 'off' or 'scale,shift_x,shift_y,baseline_x'"
+            ) from None
+        return registration, {"given": True, **dataclasses.asdict(registration)}
+    count = max(1, min(cfg.color_registration_frames, len(sequence)))
+    ids = np.unique(np.linspace(0, len(sequence) - 1, count).round().astype(int))
+    samples = [sequence.load(int(i)) for i in ids]
+    estimate = estimate_color_registration(samples, sequence.intrinsics, frame_ids=ids)
+    return (estimate.registration if estimate.applied else ColorRegistration()), estimate.as_dict()
+
+
+def _register_colors(sequence: Sequence, registration: ColorRegistration) -> Sequence:
+    load = sequence.load
+
+    def registered(i: int) -> tuple[np.ndarray, np.ndarray]:
+        color, depth = load(i)
+        return register_color(color, depth, sequence.intrinsics, registration), depth
+
+    return dataclasses.replace(sequence, load=registered)
 
 
 def _limit_depth(sequence: Sequence, depth_max: float) -> Sequence:
@@ -248,17 +297,16 @@ class _Run:
     def __init__(
         self,
         rundir: RunDir,
-        sequence: Sequence,
-        input_failures: list[dict[str, Any]],
+        prepared: PreparedSequence,
         config: Config,
         force: str | None,
         progress: StageProgress | None,
     ) -> None:
-        self.rundir, self.sequence, self.config = rundir, sequence, config
-        self.input_failures = input_failures
+        self.rundir, self.sequence, self.config = rundir, prepared.sequence, config
+        self.prepared = prepared
         self.force, self.progress = force, progress
         self.sections = config_dict(config)
-        self.input_fingerprint = sequence_fingerprint(sequence, self.sections["input"])
+        self.input_fingerprint = sequence_fingerprint(self.sequence, self.sections["input"])
         self.fingerprints: dict[str, str] = {}
         self.records: list[StageRecord] = []
         self.results: dict[str, Any] = {}
@@ -413,7 +461,7 @@ class _Run:
         reg = self.config.register
         if reg.method != "learned":
             return "none", None
-        if self._train_skip_reason() is None:
+        if self._train_skip_reason() is None and self.get("train").adopted:
             return "adapted", Path(self.get("train").model_path)
         if reg.checkpoint == "random-init":
             return "random-init", None
@@ -634,7 +682,8 @@ class _Run:
             "timings": timings,
             "metrics": export.get("metrics", {}),
             "loops": loop_rows,
-            "failures": self.input_failures + register.failures,
+            "failures": self.prepared.failures + register.failures,
+            "color_registration": self.prepared.color_registration,
             "segments": optimized.segments,
             "edges": _edge_summary(register),
             "train": self._train_report(),
@@ -670,6 +719,7 @@ class _Run:
             "pairs": len(result.pairs),
             "before": result.before,
             "after": result.after,
+            "adopted": result.adopted,
         }
 
 

@@ -28,7 +28,7 @@ from recon.io.report import read_json
 from recon.io.rundir import RunDir
 from recon.io.trajectory import read_g2o, read_kitti, read_log, read_tum
 from recon.loops import LoopCandidate
-from recon.pipeline import KILL_ENV, STAGES, canonical_mesh, run_pipeline
+from recon.pipeline import KILL_ENV, STAGES, canonical_mesh, prepare_sequence, run_pipeline
 from recon.register import RegisterResult
 from recon.synthetic import SyntheticConfig, render_sequence, write_synthetic
 from recon.types import Sequence
@@ -97,6 +97,29 @@ def memory_sequence(n: int = 40, seed: int = 0, **kwargs) -> tuple[Sequence, np.
     return rendered.to_sequence(), rendered.colors, rendered.depths
 
 
+# ------------------------------------------------------------------------------------------------ input
+
+
+def test_unregistered_kinect_colour_is_registered_on_input(shared_data: Path) -> None:
+    kitchen = shared_data / "7scenes-redkitchen"
+    raw = prepare_sequence(kitchen, config("input.color_registration=off"))
+    assert raw.color_registration is None
+    prepared = prepare_sequence(kitchen, config())
+    assert prepared.color_registration["applied"] is True and prepared.color_registration["scale"] < 0.95
+    raw_frame, frame = raw.sequence[0], prepared.sequence[0]
+    assert frame.color.shape == raw_frame.color.shape and not np.array_equal(frame.color, raw_frame.color)
+    np.testing.assert_array_equal(frame.depth, raw_frame.depth)
+
+
+def test_given_colour_registration_and_a_malformed_one(tmp_path: Path) -> None:
+    sequence, colors, _ = memory_sequence(4)
+    given = prepare_sequence(sequence, config("input.color_registration=0.9,6,-4,0"))
+    assert given.color_registration == {"given": True, "scale": 0.9, "shift_x": 6.0, "shift_y": -4.0, "baseline_x": 0.0}
+    assert not np.array_equal(given.sequence[1].color, colors[1])
+    with pytest.raises(ConfigError, match="input.color_registration"):
+        prepare_sequence(sequence, config("input.color_registration=0.9,six"))
+
+
 # ---------------------------------------------------------------------------------------------- outputs
 
 
@@ -123,6 +146,7 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     report = read_json(out / "report.json")
     for key in ("summary", "timings", "metrics", "loops", "failures", "segments", "edges", "train", "invocation"):
         assert key in report, key
+    assert report["color_registration"]["applied"] is False  # rendered colour is registered to its depth
     assert set(report["timings"]) == set(STAGES[1:])
     summary = report["summary"]
     assert summary["frames"] == 60 and summary["frames_reconstructed"] == 60 and summary["segments"] == 1
@@ -334,6 +358,28 @@ def test_train_stage_adapts_and_reports_before_and_after(small_seq: Path, tmp_pa
     assert (tmp_path / "run" / "stages" / "train" / "model.pt").is_file()
     again = run_pipeline(small_seq, tmp_path / "run", config(*overrides))
     assert statuses(again)["train"] == "cached" and statuses(again)["register"] == "cached"
+
+
+def test_adapted_weights_are_adopted_only_when_they_lower_the_loss(small_seq: Path, tmp_path: Path) -> None:
+    base = [
+        "register.checkpoint=random-init",
+        "register.keyframe_every=10",
+        "loops.enabled=false",
+        "register.refine=false",
+    ]
+    adapt = ["train.steps=2", "train.batch_size=1", "train.frame_gap=5", "train.val_pairs=2"]
+    run_pipeline(small_seq, tmp_path / "untrained", config(*base, "train.steps=0"))
+    kept = run_pipeline(small_seq, tmp_path / "kept", config(*base, *adapt, "train.adopt_min_gain=1.0"))
+    assert kept.stage("train").status == "ran" and kept.report["train"]["adopted"] is False
+    # registration used the starting weights: the same trajectory as without the train stage
+    assert (tmp_path / "kept" / "trajectory.tum").read_bytes() == (
+        tmp_path / "untrained" / "trajectory.tum"
+    ).read_bytes()
+    adopted = run_pipeline(small_seq, tmp_path / "adopted", config(*base, *adapt, "train.adopt_min_gain=-1.0"))
+    assert adopted.report["train"]["adopted"] is True
+    assert (tmp_path / "adopted" / "trajectory.tum").read_bytes() != (
+        tmp_path / "untrained" / "trajectory.tum"
+    ).read_bytes()
 
 
 def test_learned_method_runs_end_to_end(small_seq: Path, tmp_path: Path) -> None:
