@@ -71,14 +71,15 @@ class ColorRegistration:
         h, w = depth.shape
         sx, sy = w / intrinsics.width, h / intrinsics.height
         cx, cy, fx = intrinsics.cx * sx, intrinsics.cy * sy, intrinsics.fx * sx
-        u = np.arange(w, dtype=np.float32)
-        v = np.arange(h, dtype=np.float32)
-        map_x = cx + self.scale * (u[None, :] - cx) + self.shift_x * sx
-        map_y = cy + self.scale * (v[:, None] - cy) + self.shift_y * sy
-        map_x = np.broadcast_to(map_x, (h, w))
-        if self.baseline_x != 0.0:
-            map_x = map_x + np.float32(self.scale * fx * self.baseline_x) * _filled_inverse_depth(depth)
-        return np.ascontiguousarray(map_x, dtype=np.float32), np.ascontiguousarray(np.broadcast_to(map_y, (h, w)))
+        row = (cx + self.scale * (np.arange(w, dtype=np.float32) - cx) + self.shift_x * sx).astype(np.float32)
+        col = (cy + self.scale * (np.arange(h, dtype=np.float32) - cy) + self.shift_y * sy).astype(np.float32)
+        map_y = np.repeat(col[:, None], w, axis=1)
+        if self.baseline_x == 0.0:
+            return np.repeat(row[None, :], h, axis=0), map_y
+        map_x = _filled_inverse_depth(depth)
+        map_x *= np.float32(self.scale * fx * self.baseline_x)
+        map_x += row[None, :]
+        return map_x, map_y
 
 
 @dataclass(frozen=True)
@@ -123,12 +124,13 @@ def _filled_inverse_depth(depth: np.ndarray) -> np.ndarray:
     valid = depth > 0
     h, w = depth.shape
     small = (max(w // 8, 1), max(h // 8, 1))
-    total = cv2.resize(np.where(valid, depth, 0).astype(np.float32), small, interpolation=cv2.INTER_AREA)
+    total = cv2.resize(depth.astype(np.float32, copy=False), small, interpolation=cv2.INTER_AREA)  # 0 where invalid
     count = cv2.resize(valid.astype(np.float32), small, interpolation=cv2.INTER_AREA)
-    coarse = np.where(count > 0, total / np.maximum(count, 1e-6), 0)
-    fill = np.median(depth[valid]) if valid.any() else 2.0
-    coarse = cv2.resize(np.where(coarse > 0, coarse, fill).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-    return (1.0 / np.where(valid, depth, coarse)).astype(np.float32)
+    mean = float(total.sum() / count.sum()) if count.sum() > 0 else 2.0
+    coarse = np.where(count > 0, total / np.maximum(count, 1e-6), mean)
+    inverse = cv2.resize((1.0 / coarse).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    np.reciprocal(depth.astype(np.float32, copy=False), out=inverse, where=valid)
+    return inverse
 
 
 def _depth_edges(depth: np.ndarray) -> np.ndarray:

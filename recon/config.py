@@ -247,6 +247,13 @@ class LoopConfig:
     """Proximity candidates: camera centres within this many metres in the current estimate (0 = off)."""
     proximity_max_angle_deg: float = 30.0
     """... and optical axes within this many degrees of each other."""
+    proximity_rank: str = "drift"
+    """Order of the proximity candidates before the cap: ``distance`` (nearest first) or ``drift`` (distance over
+    the square root of the frames between the two: drift grows like a random walk, so a revisit after a long
+    excursion constrains more than a near pair a few seconds apart). RedKitchen, 1000 frames, 200 candidates:
+    ATE 4.10 cm by distance (its 200 never reached the return to the start, frames 0-99 vs 900-999), 3.71 by
+    drift; with 400 candidates by drift 4.30 (more verified loops, whose relative poses are 2.3 cm off median
+    against 0.7 cm for consecutive keyframes)."""
     max_candidates: int = 200
     """At most this many candidates in all, taken alternately from the best appearance and proximity ones."""
     min_confidence: float = 0.3
@@ -328,8 +335,12 @@ class RegisterConfig:
     Measured: the three levels [10, 10, 5] did not converge from a start 8 cm off (synthetic room, 33 mm
     left; four levels: 0.4 mm, 137 vs 118 ms); ATE (learned, train.steps=0) SUN3D fragment-1 4.76 -> 2.69 cm,
     fragment-2 1.35 -> 1.14 cm."""
-    refine_depth_max: float = 4.0
-    """Depth beyond this many metres is ignored by the refinement."""
+    refine_depth_max: float = 3.0
+    """Depth beyond this many metres is ignored by the refinement (Open3D's reconstruction system uses 3 m too:
+    a structured-light sensor's depth error grows with the square of the range). Measured ATE (SE3 cm, learned,
+    train.steps=0) at 4 / 3.5 / 3 / 2.75 / 2.5 m: SUN3D fragment-2 1.13 / 0.96 / 0.73 / 0.85 / 1.00, fragment-1
+    2.45 / 1.78 / 2.20 / 2.28 / 2.29; RedKitchen 4.10 (4 m) vs 4.13 (3 m). Pairs 5 frames apart on fragment-2,
+    from the true pose: hybrid odometry's translation is 3.4% short at 4 m and unbiased (median) at 3 m."""
     refine_min_fitness: float = 0.6
     """Accept a refinement only when its inlier fraction (of frame b's valid depth pixels) reaches this..."""
     refine_max_translation: float = 0.05

@@ -33,6 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from recon.config import LoopConfig
+from recon.errors import ConfigError
 from recon.geometry import backproject, invert_pose, project, relative_pose, rotation_angle_deg, transform_points
 from recon.pairwise.base import PairwiseMethod, correspondence_information, register_many
 from recon.types import Frame, PairResult, Sequence
@@ -192,7 +193,7 @@ def score_candidates(
     Appearance: for each keyframe, its ``appearance_top_k`` most similar keyframes beyond the gap with a
     cosine similarity of at least ``appearance_min_similarity``, ranked by similarity. Proximity: camera
     centres within ``proximity_radius`` metres and optical axes within ``proximity_max_angle_deg``,
-    ranked by distance. The cap takes the two ranked lists alternately, so neither source starves the other.
+    ranked by ``proximity_rank``. The cap takes the two ranked lists alternately, so neither source starves the other.
     """
     n = _count(descriptors, poses, keyframe_ids)
     ids = np.arange(n, dtype=np.int64) if keyframe_ids is None else np.asarray(keyframe_ids, dtype=np.int64)
@@ -246,7 +247,8 @@ def _appearance_pairs(desc: np.ndarray, ids: np.ndarray, config: LoopConfig) -> 
 
 
 def _proximity_pairs(poses: np.ndarray, ids: np.ndarray, config: LoopConfig) -> list[tuple[int, int, float]]:
-    """(a, b, distance) with a < b positions, nearest first: centres within the radius, axes within the angle.
+    """(a, b, distance) with a < b positions, centres within the radius and axes within the angle, best first
+    by ``config.proximity_rank`` (distance, or distance / sqrt(frame gap)).
 
     poses: (N, 4, 4) ``T_world_cam``; the optical axis of a camera is its rotation's third column.
     """
@@ -263,7 +265,10 @@ def _proximity_pairs(poses: np.ndarray, ids: np.ndarray, config: LoopConfig) -> 
     )
     a, b = a[keep], b[keep]
     dist = np.linalg.norm(centres[a] - centres[b], axis=1)
-    order = np.lexsort((b, a, dist))
+    if config.proximity_rank not in ("distance", "drift"):
+        raise ConfigError(f"loops.proximity_rank: {config.proximity_rank!r} is not 'distance' or 'drift'")
+    rank = dist if config.proximity_rank == "distance" else dist / np.sqrt(np.abs(ids[a] - ids[b]).astype(float))
+    order = np.lexsort((b, a, rank))
     return [(int(a[o]), int(b[o]), float(dist[o])) for o in order]
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from recon.config import LoopConfig, load_config
+from recon.errors import ConfigError
 from recon.geometry import invert_pose, make_pose, relative_pose, rotation_angle_deg, so3_exp
 from recon.loops import (
     LoopCandidate,
@@ -164,6 +165,19 @@ def test_candidate_rules_gap_dedup_cap_and_ids() -> None:
     assert find_candidates(None, poses, ids, config) == [(0, 70)]
     with pytest.raises(ValueError, match="disagree"):
         find_candidates(desc, poses[:5], ids, config)
+
+
+def test_proximity_rank_prefers_long_excursions_under_drift() -> None:
+    """Keyframes (frame ids) 0 and 100 are 0.3 m apart, 50 and 80 only 0.2 m: nearest first puts the short
+    revisit first; by drift (distance / sqrt(gap): 0.030 vs 0.037) the return after 100 frames comes first."""
+    ids = np.array([0, 50, 80, 100])
+    centres = [[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.2, 0.0, 0.0], [0.3, 0.0, 0.0]]
+    poses = np.stack([make_pose(np.eye(3), c) for c in centres])
+    config = LoopConfig(appearance_top_k=0, min_frame_gap=30, proximity_radius=0.5)
+    assert find_candidates(None, poses, ids, replace(config, proximity_rank="distance")) == [(50, 80), (0, 100)]
+    assert find_candidates(None, poses, ids, replace(config, proximity_rank="drift")) == [(0, 100), (50, 80)]
+    with pytest.raises(ConfigError, match="proximity_rank"):
+        find_candidates(None, poses, ids, replace(config, proximity_rank="nearest"))
 
 
 # ------------------------------------------------------------------------------------------ depth overlap
