@@ -42,6 +42,10 @@ logger = logging.getLogger(__name__)
 
 _ANALYSIS_WIDTH = 320
 """Frames are analysed at this width (half of 640 x 480): 4x cheaper, and edges a few pixels wide anyway."""
+_MIN_WIDTH = 120
+"""Narrower images are not analysed: too few edges for the correlation to mean anything."""
+_MIN_SCORE = 0.15
+"""An estimate scoring below this is never applied (random colour on random depth reached 0.11 on one frame)."""
 _EDGE_BLUR_PX = 2.0
 _DEPTH_JUMP = 0.05
 """Relative depth step between neighbouring pixels that makes an occlusion edge."""
@@ -265,21 +269,33 @@ def estimate_color_registration(
     """Fit the colour-to-depth registration of a recording from a few of its frames.
 
     frames: (color (H, W, 3) uint8, depth (H, W) float32 metres) pairs, a handful spread over the recording
-    (8 suffice on 7-Scenes). A coarse grid over scale 0.85-1.1 and baselines of +-4 cm, each with its best shift
-    within +-12 px, then a pattern search down to 0.2% / 0.5 px / 4 mm. The estimate is ``applied`` only when its score
-    beats the identity's by the relative ``min_gain`` (and by 0.02 absolute): a registered recording keeps its
-    colour untouched. Measured (8 frames, about 1 s): 7-Scenes RedKitchen 0.25 vs 0.14 at scale 0.906,
-    baseline -2 cm (the Kinect's 525 / 585 px and 2.5 cm); SUN3D, registered, within 4% of the identity; TUM
-    fr1 (9 frames, registered by the driver) 23% above it with implausible numbers (scale 1.06, 12 px).
+    (8 suffice on 7-Scenes). A coarse grid over scale 0.85-1.1 and baselines of +-4 cm, each with its best
+    shift within +-12 px, then a pattern search down to 0.2% / 0.5 px / 4 mm. The estimate is ``applied`` only
+    when its score beats the identity's by the relative ``min_gain`` (and by 0.02 absolute, and reaches 0.15):
+    a registered recording keeps its colour untouched. Images narrower than 120 px are not analysed.
+    Measured (8 frames, about 1 s): 7-Scenes RedKitchen 0.25 vs 0.14 at scale 0.906, baseline -2 cm (the
+    Kinect's 525 / 585 px and 2.5 cm); SUN3D, registered, within 4% of the identity; TUM fr1 (9 frames,
+    registered by the driver) 23% above it with implausible numbers (scale 1.06, 12 px).
     """
     analysed = [_analyse(color, depth) for color, depth in frames]
-    identity_score = _edge_alignment_score(analysed, intrinsics, ColorRegistration())
+    identity = ColorRegistration()
+    identity_score = _edge_alignment_score(analysed, intrinsics, identity)
+    ids = tuple(int(i) for i in frame_ids)
+    if not analysed or analysed[0].depth.shape[1] < _MIN_WIDTH:
+        logger.info("colour-to-depth registration: images narrower than %d px, not estimated", _MIN_WIDTH)
+        return ColorRegistrationEstimate(identity, identity_score, identity_score, False, ids)
     _, coarse = max(
         (_best_shift(analysed, intrinsics, float(s), float(b)) for s in _SCALES for b in _BASELINES),
         key=lambda scored: scored[0],
     )
     best_score, best = _pattern_search(analysed, intrinsics, coarse)
-    applied = best_score >= identity_score * (1 + min_gain) and best_score - identity_score >= 0.02
+    if best_score <= identity_score:
+        best, best_score = identity, identity_score
+    applied = (
+        best_score >= identity_score * (1 + min_gain)
+        and best_score - identity_score >= 0.02
+        and best_score >= _MIN_SCORE
+    )
     logger.info(
         "colour-to-depth registration: scale %.4f shift (%.2f, %.2f) px baseline %.4f m, edge correlation %.3f vs "
         "%.3f unregistered: %s",
@@ -291,4 +307,4 @@ def estimate_color_registration(
         identity_score,
         "applied" if applied else "not applied",
     )
-    return ColorRegistrationEstimate(best, best_score, identity_score, applied, tuple(int(i) for i in frame_ids))
+    return ColorRegistrationEstimate(best, best_score, identity_score, applied, ids)

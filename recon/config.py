@@ -49,7 +49,7 @@ class InputConfig:
     frames and applied when it lines colour edges up with depth edges clearly better than the recording as
     stored (7-Scenes, whose Kinect v1 colour was never registered: yes; SUN3D, TUM, synthetic: no); ``off``;
     or ``scale,shift_x,shift_y,baseline_x`` (pixels, metres) to apply those numbers. Measured on RedKitchen
-    (1000 frames, train.steps=0): ATE 4.40 -> 4.09 cm, trajectory scale 1.039 -> 0.999 (Sim(3) fit)."""
+    (1000 frames, train.steps=0): ATE 4.40 -> 4.10 cm, trajectory scale 1.039 -> 1.002 (Sim(3) fit)."""
     color_registration_frames: int = 8
     """``auto``: frames, spread evenly over the sequence, the registration is fitted on."""
     color_topic: str = ""

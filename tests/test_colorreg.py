@@ -98,3 +98,12 @@ def test_real_kinect_v1_colour_is_registered(shared_data):
 def test_registered_real_colour_is_kept(shared_data):
     sequence = recon.open_sequence(shared_data / "sun3d-studyroom" / "fragment-2-rgbd-frames")
     assert not estimate_color_registration(_sample(sequence), sequence.intrinsics).applied
+
+
+def test_noise_and_tiny_images_are_never_registered():
+    rng = np.random.default_rng(0)
+    for h, w in ((12, 16), (120, 160), (480, 640)):
+        intr = Intrinsics(fx=float(w), fy=float(w), cx=w / 2, cy=h / 2, width=w, height=h)
+        frames = [(rng.integers(0, 255, (h, w, 3), dtype=np.uint8), rng.uniform(0.5, 3, (h, w)).astype(np.float32))]
+        estimate = estimate_color_registration(frames + [(frames[0][0], np.zeros((h, w), np.float32))], intr)
+        assert not estimate.applied and estimate.score >= estimate.identity_score
