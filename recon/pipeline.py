@@ -207,8 +207,14 @@ def _color_registration(sequence: Sequence, cfg: InputConfig) -> tuple[ColorRegi
         return registration, {"given": True, **dataclasses.asdict(registration)}
     count = max(1, min(cfg.color_registration_frames, len(sequence)))
     ids = np.unique(np.linspace(0, len(sequence) - 1, count).round().astype(int))
-    samples = [sequence.load(int(i)) for i in ids]
-    estimate = estimate_color_registration(samples, sequence.intrinsics, frame_ids=ids)
+    samples, used = [], []
+    for i in ids:
+        try:
+            samples.append(sequence.load(int(i)))
+            used.append(int(i))
+        except ReconError as exc:  # a corrupt frame is the register stage's to report
+            logger.warning("colour-to-depth registration: frame %d skipped: %s", i, exc)
+    estimate = estimate_color_registration(samples, sequence.intrinsics, frame_ids=used)
     return (estimate.registration if estimate.applied else ColorRegistration()), estimate.as_dict()
 
 
