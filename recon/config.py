@@ -465,7 +465,10 @@ def load_config(files: list[Path] | tuple[Path, ...] = (), overrides: list[str] 
             merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
         except OmegaConfBaseException as exc:
             raise ConfigError(f"--set {item}: {_short(exc)}") from None
-    return OmegaConf.to_object(merged)  # type: ignore[return-value]
+    config: Config = OmegaConf.to_object(merged)  # type: ignore[assignment]
+    if config.input.color_registration in ("False", "false"):  # YAML 1.1 reads a bare `off` as a boolean
+        config.input.color_registration = "off"
+    return config
 
 
 def _short(exc: OmegaConfBaseException) -> str:

@@ -195,7 +195,7 @@ def prepare_sequence(source: str | os.PathLike | Sequence, config: Config) -> Pr
 def _color_registration(sequence: Sequence, cfg: InputConfig) -> tuple[ColorRegistration, dict[str, Any] | None]:
     """(registration to apply, report record) for ``input.color_registration``."""
     mode = str(cfg.color_registration).strip()
-    if mode.lower() in ("off", "false", "none", ""):  # YAML reads a bare `off` as False
+    if mode in ("off", ""):
         return ColorRegistration(), None
     if mode != "auto":
         try:
