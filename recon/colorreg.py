@@ -109,7 +109,7 @@ class ColorRegistrationEstimate:
 def register_color(
     color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, registration: ColorRegistration
 ) -> np.ndarray:
-    """Colour resampled onto the depth image's pixels: (H, W, 3) uint8 like ``color``.
+    """Colour resampled onto the depth image's pixels: (H, W, 3) uint8, the depth image's size.
 
     color: (Hc, Wc, 3) uint8 as recorded; depth: (H, W) float32 metres (0 invalid) at the intrinsics'
     resolution. Colour read outside the colour image repeats its border.
