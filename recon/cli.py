@@ -105,6 +105,12 @@ def _build_parser() -> argparse.ArgumentParser:
         "--option", action="append", default=[], metavar="KEY=VALUE", help="method option, e.g. subsets_test=20"
     )
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the summary as JSON")
+    p.add_argument(
+        "--color-registration",
+        default="auto",
+        metavar="MODE",
+        help="colour-to-depth registration as in recon run: auto (default), off, or scale,shift_x,shift_y,baseline_x",
+    )
     _add_input_options(p)
     p.set_defaults(func=_cmd_pairs)
 
@@ -312,16 +318,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_pairs(args: argparse.Namespace) -> int:
+    from recon.config import InputConfig
     from recon.io import open_sequence
     from recon.io.report import write_json
     from recon.pairwise import make_method
     from recon.pairwise.evaluation import evaluate_pairs, format_summary_table
+    from recon.pipeline import apply_color_registration
 
     options: dict[str, Any] = dict(_parse_option(item) for item in args.option)
     if args.checkpoint is not None:
         options["checkpoint"] = args.checkpoint
     method = make_method(args.method, **options)
     sequence = open_sequence(args.sequence, **_input_options(args))
+    sequence, registration = apply_color_registration(sequence, InputConfig(color_registration=args.color_registration))
+    if registration is not None and registration.get("applied", True):
+        console.print(f"colour registered to depth: scale {registration['scale']:.4f}", highlight=False)
     with _progress(f"pairs ({args.method})") as progress:
         evaluation = evaluate_pairs(sequence, method, gap=args.gap, stride=args.stride, progress=progress)
     sys.stdout.write(format_summary_table({args.method: evaluation.summary}) + "\n")

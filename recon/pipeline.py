@@ -63,6 +63,7 @@ __all__ = [
     "StageRecord",
     "canonical_mesh",
     "PreparedSequence",
+    "apply_color_registration",
     "prepare_sequence",
     "run_pipeline",
     "sequence_fingerprint",
@@ -186,10 +187,17 @@ def prepare_sequence(source: str | os.PathLike | Sequence, config: Config) -> Pr
     sequence, failures = _drop_repeated_timestamps(sequence)
     if len(sequence) < 2:
         raise ReconError(f"{name}: {len(sequence)} frame; a reconstruction needs at least 2 frames")
+    sequence, record = apply_color_registration(sequence, cfg)
+    return PreparedSequence(sequence, failures, record)
+
+
+def apply_color_registration(sequence: Sequence, cfg: InputConfig) -> tuple[Sequence, dict[str, Any] | None]:
+    """``sequence`` with ``cfg.color_registration`` applied (a view whose frames decode registered colour) and
+    the report record (``PreparedSequence.color_registration``). Raises ConfigError for a malformed value."""
     registration, record = _color_registration(sequence, cfg)
     if not registration.is_identity:
         sequence = _register_colors(sequence, registration)
-    return PreparedSequence(sequence, failures, record)
+    return sequence, record
 
 
 def _color_registration(sequence: Sequence, cfg: InputConfig) -> tuple[ColorRegistration, dict[str, Any] | None]:

@@ -174,6 +174,17 @@ def test_pairs_json_has_the_flat_keys(capsys, shared_data: Path, tmp_path: Path)
     assert summary["rot_acc_5"] == 100.0  # SIFT + refit is reliable on this fragment at gap 20
 
 
+def test_pairs_registers_unregistered_colour_as_recon_run_does(capsys, shared_data: Path) -> None:
+    kitchen = str(shared_data / "7scenes-redkitchen")
+    args = ["pairs", kitchen, "--method", "identity", "--stride", "300"]
+    code, stdout, _ = run(capsys, *args)
+    assert code == 0 and "colour registered to depth: scale 0.9" in stdout
+    code, stdout, _ = run(capsys, *args, "--color-registration", "off")
+    assert code == 0 and "colour registered" not in stdout
+    code, _, err = run(capsys, *args, "--color-registration", "0.9,x")
+    assert code == 2 and "color_registration" in err
+
+
 def test_pairs_without_ground_truth_is_an_error(capsys, shared_data: Path) -> None:
     code, _, err = run(capsys, "pairs", str(shared_data / "open3d-samples"), "--method", "identity", "--gap", "2")
     assert code == 2 and "ground-truth" in err

@@ -23,10 +23,12 @@ from pathlib import Path
 from typing import Any
 
 import recon
+from recon.config import InputConfig
 from recon.errors import ReconError
 from recon.io.atomic import atomic_write_text
 from recon.pairwise import make_method
 from recon.pairwise.evaluation import PairsEvaluation, evaluate_pairs, format_summary_table
+from recon.pipeline import apply_color_registration
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
@@ -84,6 +86,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no-learned", action="store_true", help="run the baselines only")
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint option for the trained rows")
     parser.add_argument("--allow-missing", action="store_true", help="exit 0 even if some rows could not run")
+    parser.add_argument(
+        "--color-registration", default="auto", help="as recon run's input.color_registration (auto, off, numbers)"
+    )
     return parser.parse_args(argv)
 
 
@@ -108,10 +113,17 @@ def run_dataset(
     label: str, path: Path, frames: range | None, rows: list[Row], args: argparse.Namespace
 ) -> dict[str, Any]:
     """Evaluate every row on one dataset; rows that cannot be built land in ``not_run`` with the reason."""
-    sequence = recon.open_sequence(path)
+    sequence, registration = apply_color_registration(
+        recon.open_sequence(path), InputConfig(color_registration=args.color_registration)
+    )
     if frames is not None:
         sequence = sequence.select(frames)
-    results: dict[str, Any] = {"path": str(path), "frames": _frames_text(frames, len(sequence)), "rows": {}}
+    results: dict[str, Any] = {
+        "path": str(path),
+        "frames": _frames_text(frames, len(sequence)),
+        "color_registration": registration,
+        "rows": {},
+    }
     not_run: dict[str, str] = {}
     for row_label, name, options in rows:
         try:
