@@ -72,16 +72,22 @@ class ColorRegistration:
 
         depth: (H, W) metres, 0 = invalid; invalid pixels take the parallax of the valid depth around them.
         """
-        h, w = depth.shape
+        inverse_depth = _filled_inverse_depth(depth) if self.baseline_x != 0.0 else None
+        return self._coordinates(depth.shape, intrinsics, inverse_depth)
+
+    def _coordinates(
+        self, shape: tuple[int, ...], intrinsics: Intrinsics, inverse_depth: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``color_coordinates`` from a precomputed ``_filled_inverse_depth`` (None: no parallax term)."""
+        h, w = shape
         sx, sy = w / intrinsics.width, h / intrinsics.height
         cx, cy, fx = intrinsics.cx * sx, intrinsics.cy * sy, intrinsics.fx * sx
         row = (cx + self.scale * (np.arange(w, dtype=np.float32) - cx) + self.shift_x * sx).astype(np.float32)
         col = (cy + self.scale * (np.arange(h, dtype=np.float32) - cy) + self.shift_y * sy).astype(np.float32)
         map_y = np.repeat(col[:, None], w, axis=1)
-        if self.baseline_x == 0.0:
+        if self.baseline_x == 0.0 or inverse_depth is None:
             return np.repeat(row[None, :], h, axis=0), map_y
-        map_x = _filled_inverse_depth(depth)
-        map_x *= np.float32(self.scale * fx * self.baseline_x)
+        map_x = inverse_depth * np.float32(self.scale * fx * self.baseline_x)
         map_x += row[None, :]
         return map_x, map_y
 
@@ -162,12 +168,18 @@ def _color_edges(color: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Analysis:
-    """One frame at analysis resolution: depth edges, colour edges, depth, and the score's interior window."""
+    """One frame at analysis resolution: depth edges, colour edges, filled inverse depth (for the parallax,
+    computed once for every candidate registration) and the score's interior window."""
 
     depth_edges: np.ndarray
     color_edges: np.ndarray
-    depth: np.ndarray
+    inverse_depth: np.ndarray
     window: tuple[slice, slice]
+
+    def warped_color_edges(self, intrinsics: Intrinsics, registration: ColorRegistration) -> np.ndarray:
+        """The colour edges read through ``registration`` at each depth pixel."""
+        map_x, map_y = registration._coordinates(self.inverse_depth.shape, intrinsics, self.inverse_depth)
+        return cv2.remap(self.color_edges, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 def _analyse(color: np.ndarray, depth: np.ndarray) -> _Analysis:
@@ -180,7 +192,7 @@ def _analyse(color: np.ndarray, depth: np.ndarray) -> _Analysis:
     return _Analysis(
         _depth_edges(small_depth),
         _color_edges(small_color),
-        small_depth,
+        _filled_inverse_depth(small_depth),
         (slice(mh, size[1] - mh), slice(mw, size[0] - mw)),
     )
 
@@ -190,8 +202,7 @@ def _edge_alignment_score(frames: list[_Analysis], intrinsics: Intrinsics, regis
     ``registration`` (1 = every depth edge has a colour edge on it)."""
     scores = []
     for frame in frames:
-        map_x, map_y = registration.color_coordinates(frame.depth, intrinsics)
-        warped = cv2.remap(frame.color_edges, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        warped = frame.warped_color_edges(intrinsics, registration)
         a, b = frame.depth_edges[frame.window].ravel(), warped[frame.window].ravel()
         if a.std() > 0 and b.std() > 0:
             scores.append(float(np.corrcoef(a, b)[0, 1]))
@@ -220,12 +231,11 @@ def _best_shift(
     """(score, registration) with the best whole-pixel shift for this scale and baseline: the correlation of
     every shift at once by ``cv2.matchTemplate`` (normalised cross-correlation = the score's Pearson r)."""
     base = ColorRegistration(scale, 0.0, 0.0, baseline_x)
-    analysis_px = frames[0].depth.shape[1] / intrinsics.width
+    analysis_px = frames[0].inverse_depth.shape[1] / intrinsics.width
     reach = max(int(np.ceil(_MAX_SHIFT_PX * analysis_px)), 1)
     total = None
     for frame in frames:
-        map_x, map_y = base.color_coordinates(frame.depth, intrinsics)
-        warped = cv2.remap(frame.color_edges, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        warped = frame.warped_color_edges(intrinsics, base)
         rows, cols = frame.window
         search = warped[rows.start - reach : rows.stop + reach, cols.start - reach : cols.stop + reach]
         scores = cv2.matchTemplate(search, frame.depth_edges[frame.window], cv2.TM_CCOEFF_NORMED)
@@ -281,7 +291,7 @@ def estimate_color_registration(
     identity = ColorRegistration()
     identity_score = _edge_alignment_score(analysed, intrinsics, identity)
     ids = tuple(int(i) for i in frame_ids)
-    if not analysed or analysed[0].depth.shape[1] < _MIN_WIDTH:
+    if not analysed or analysed[0].inverse_depth.shape[1] < _MIN_WIDTH:
         logger.info("colour-to-depth registration: images narrower than %d px, not estimated", _MIN_WIDTH)
         return ColorRegistrationEstimate(identity, identity_score, identity_score, False, ids)
     _, coarse = max(
