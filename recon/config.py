@@ -341,6 +341,11 @@ class RegisterConfig:
     train.steps=0) at 4 / 3.5 / 3 / 2.75 / 2.5 m: SUN3D fragment-2 1.13 / 0.96 / 0.73 / 0.85 / 1.00, fragment-1
     2.45 / 1.78 / 2.20 / 2.28 / 2.29; RedKitchen 4.10 (4 m) vs 4.13 (3 m). Pairs 5 frames apart on fragment-2,
     from the true pose: hybrid odometry's translation is 3.4% short at 4 m and unbiased (median) at 3 m."""
+    refine_depth_outlier: float = 0.07
+    """Odometry: a pixel pair whose depths differ by more than this many metres is no correspondence (Open3D's
+    default) ..."""
+    refine_depth_huber: float = 0.05
+    """... and the depth residual is Huber-weighted beyond this many metres (Open3D's default)."""
     refine_min_fitness: float = 0.6
     """Accept a refinement only when its inlier fraction (of frame b's valid depth pixels) reaches this..."""
     refine_max_translation: float = 0.05
@@ -353,6 +358,38 @@ class RegisterConfig:
     (the geometric check then judges the result) ..."""
     refine_guess_max_rotation_deg: float = 20.0
     """... and this many degrees."""
+    track_model: bool = False
+    """Frame-to-model tracking (KinectFusion's, Newcombe et al. 2011): every frame from one keyframe to the next
+    is tracked by odometry against a ray cast of a TSDF of the frames tracked before it, starting from an even
+    share of the keyframe edge's motion (learned, refined frame to frame), and fused into it when accepted.
+    The consecutive keyframe edge then takes the two keyframes' model poses; the frames between keep theirs
+    (relative to the keyframe, composed with its optimised pose). Where a keyframe is not tracked, the edge
+    stays frame to frame and the model restarts from that keyframe. Needs ``refine``.
+
+    Off by default: it helps long sequences and hurts short ones, at about twice the register stage's time.
+    ATE cm (SE3, train.steps=0) off / on: RedKitchen 1000 frames 3.71 / 3.29 (chained keyframes 4.69 / 3.28;
+    its ground truth is itself KinectFusion's frame-to-model tracking), SUN3D fragment-2 0.73 / 0.87,
+    fragment-1 2.20 / 2.35, TUM fr1/desk 9 frames 0.23 / 0.23."""
+    model_method: str = "point-to-plane"
+    """Frame-to-model tracking: the refinement stages (as ``refine_method``) against the model's ray cast.
+    ``hybrid`` lost track on RedKitchen (80 cm ATE, tracking every frame): the cast's colour is too blurred."""
+    model_depth_outlier: float = 0.02
+    """Frame-to-model tracking: ``refine_depth_outlier`` against the model (``refine_depth_huber`` is half of it).
+    A TSDF's silhouettes bulge into the band behind objects; those few pixels, 1-45 cm off, pulled a pose on
+    the synthetic room, tracked from the truth, 1.2 cm off at the default 7 cm, 0.2 mm at 2 cm. RedKitchen ATE
+    at 2 / 3 / 4 cm: 3.29 / 3.52 / 3.42 cm."""
+    model_min_frames: int = 10
+    """Frame-to-model tracking: a model of fewer frames tracks and grows, but its poses are not used (edges
+    stay frame to frame, the frames between interpolated): it averages little noise yet, and its ray cast is
+    off by up to a voxel (``recon.tsdf``), which with one frame moved a pose 7 mm off on the synthetic room.
+    Without this, TUM fr1/desk's 9 frames went from 0.23 to 0.66 cm ATE."""
+    model_voxel_size: float = 0.01
+    """Frame-to-model tracking: the TSDF's voxel size in metres ..."""
+    model_trunc_voxel_multiplier: float = 8.0
+    """... its truncation distance in voxels ..."""
+    model_weight_threshold: float = 2.0
+    """... and the observation weight (frames fused) a voxel needs to be a surface in the ray cast (less while
+    the model holds fewer frames)."""
     refine_icp_width: int = 160
     """``icp`` / ``colored-icp`` stages: the clouds are back-projected from depth subsampled to this width."""
     refine_icp_voxels: list[float] = field(default_factory=lambda: [0.02])

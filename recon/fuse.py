@@ -1,18 +1,9 @@
 """TSDF fusion of RGB-D frames at known poses into a coloured triangle mesh (Open3D ``VoxelBlockGrid``).
 
 Frames are streamed: only the voxel grid stays in memory. Poses are ``T_world_cam`` (camera-to-world,
-metres); Open3D wants the extrinsic world-to-camera, ``inv(T_world_cam)``. The mesh comes back in the world
-frame, metres.
+metres). The mesh comes back in the world frame, metres.
 
-Open3D details this module relies on (open3d 0.20, checked in its integration kernel):
-
-- Depth is float32 metres with ``depth_scale=1.0`` (Open3D divides by the scale), which then requires the
-  colour as float32 in [0, 1]; the other accepted pair is uint16 depth with uint8 colour. Colour is stored
-  scaled to [0, 255] and comes back in [0, 1] from ``extract_triangle_mesh``.
-- A voxel projects to the pixel ``int(u)`` (truncation), i.e. Open3D's pixel centres are at ``u + 0.5``.
-  recon puts pixel centres at integer ``u`` (``recon.geometry.pixel_grid``), so the principal point is
-  shifted by half a pixel in the intrinsic matrix handed to Open3D.
-- The legacy ``ScalableTSDFVolume`` integrates nothing in open3d 0.20 (an empty mesh, silently); it is not used.
+The volume itself (and the Open3D conventions it handles) is ``recon.tsdf.TsdfVolume``.
 
 After extraction, connected pieces of the mesh with too few triangles (floating specks from depth noise
 or from outliers seen in a few frames) are removed (``remove_small_fragments``).
@@ -25,14 +16,12 @@ import time
 from collections.abc import Callable, Iterable
 
 import numpy as np
-import open3d as o3d
-import open3d.core as o3c
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from recon.config import FuseConfig
 from recon.errors import ConfigError
-from recon.geometry import invert_pose
+from recon.tsdf import TsdfVolume
 from recon.types import Frame, Intrinsics, Mesh
 
 __all__ = ["ProgressCallback", "fuse_frames", "remove_small_fragments", "triangle_components"]
@@ -72,12 +61,17 @@ def fuse_frames(
     poses = _check_poses(poses)
     if intrinsics.distortion and any(intrinsics.distortion):
         logger.warning("fusing images with lens distortion %s as if undistorted", intrinsics.distortion)
-    device = o3c.Device(config.device)
-    grid = _make_grid(config, device)
-    K = _open3d_intrinsic(intrinsics)
-
+    volume = TsdfVolume(
+        config.voxel_size,
+        config.trunc_voxel_multiplier,
+        config.depth_min,
+        config.depth_max,
+        config.block_resolution,
+        config.block_count,
+        config.device,
+    )
     start = time.perf_counter()
-    integrated, skipped = _integrate_stream(grid, frames, poses, K, intrinsics, config, device, progress)
+    integrated, skipped = _integrate_stream(volume, frames, poses, intrinsics, config, progress)
     integrate_seconds = time.perf_counter() - start
     if skipped:
         logger.warning(
@@ -88,7 +82,7 @@ def fuse_frames(
             config.depth_max,
         )
 
-    mesh = _extract(grid, config)
+    mesh = volume.extract_mesh(config.weight_threshold)
     n_before = len(mesh.triangles)
     mesh = remove_small_fragments(mesh, config.min_fragment_triangles, config.min_fragment_fraction)
     logger.info(
@@ -97,7 +91,7 @@ def fuse_frames(
         integrated,
         integrate_seconds,
         1000.0 * integrate_seconds / max(integrated, 1),
-        grid.hashmap().size(),
+        volume.blocks,
         len(mesh.vertices),
         len(mesh.triangles),
         n_before - len(mesh.triangles),
@@ -113,13 +107,11 @@ def fuse_frames(
 
 
 def _integrate_stream(
-    grid: o3d.t.geometry.VoxelBlockGrid,
+    volume: TsdfVolume,
     frames: Iterable[FrameInput],
     poses: np.ndarray,
-    K: o3c.Tensor,
     intrinsics: Intrinsics,
     config: FuseConfig,
-    device: o3c.Device,
     progress: ProgressCallback | None,
 ) -> tuple[int, int]:
     """Integrate every ``every_kth`` frame; returns (frames integrated, frames skipped for lack of depth)."""
@@ -132,7 +124,7 @@ def _integrate_stream(
         if index % config.every_kth:
             continue
         color, depth = _frame_arrays(frame, intrinsics, index)
-        if _integrate(grid, color, depth, poses[index], K, config, device):
+        if volume.integrate(color, depth, poses[index], intrinsics):
             integrated += 1
         else:
             skipped += 1
@@ -141,26 +133,6 @@ def _integrate_stream(
     if seen != len(poses):
         raise ValueError(f"{seen} frames for {len(poses)} poses")
     return integrated, skipped
-
-
-def _make_grid(config: FuseConfig, device: o3c.Device) -> o3d.t.geometry.VoxelBlockGrid:
-    return o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight", "color"),
-        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-        attr_channels=((1), (1), (3)),
-        voxel_size=float(config.voxel_size),
-        block_resolution=int(config.block_resolution),
-        block_count=int(config.block_count),
-        device=device,
-    )
-
-
-def _open3d_intrinsic(intrinsics: Intrinsics) -> o3c.Tensor:
-    """(3, 3) float64 camera matrix for Open3D: principal point shifted by +0.5 px (pixel centres at u + 0.5)."""
-    K = intrinsics.K.copy()
-    K[0, 2] += 0.5
-    K[1, 2] += 0.5
-    return o3c.Tensor(K, o3c.float64)
 
 
 def _frame_arrays(frame: FrameInput, intrinsics: Intrinsics, index: int) -> tuple[np.ndarray, np.ndarray]:
@@ -173,48 +145,6 @@ def _frame_arrays(frame: FrameInput, intrinsics: Intrinsics, index: int) -> tupl
             f"({intrinsics.width}x{intrinsics.height})"
         )
     return color, depth
-
-
-def _integrate(
-    grid: o3d.t.geometry.VoxelBlockGrid,
-    color: np.ndarray,
-    depth: np.ndarray,
-    T_world_cam: np.ndarray,
-    K: o3c.Tensor,
-    config: FuseConfig,
-    device: o3c.Device,
-) -> bool:
-    """Integrate one frame; depth outside [depth_min, depth_max] metres is ignored.
-
-    Returns False (and integrates nothing) when the frame has no valid depth in that range.
-    """
-    depth = np.asarray(depth, dtype=np.float32)
-    depth = np.where((depth >= config.depth_min) & (depth <= config.depth_max), depth, np.float32(0.0))
-    if not np.any(depth > 0):
-        return False  # Open3D raises on a frame that touches no block
-    color01 = np.ascontiguousarray(color, dtype=np.float32) * np.float32(1.0 / 255.0)
-    depth_image = o3d.t.geometry.Image(o3c.Tensor.from_numpy(np.ascontiguousarray(depth)).to(device))
-    color_image = o3d.t.geometry.Image(o3c.Tensor.from_numpy(color01).to(device))
-    extrinsic = o3c.Tensor(invert_pose(T_world_cam), o3c.float64)  # world-to-camera
-    depth_max, trunc = float(config.depth_max), float(config.trunc_voxel_multiplier)  # pybind rejects ints
-    blocks = grid.compute_unique_block_coordinates(depth_image, K, extrinsic, 1.0, depth_max, trunc)
-    grid.integrate(blocks, depth_image, color_image, K, K, extrinsic, 1.0, depth_max, trunc)
-    return True
-
-
-def _extract(grid: o3d.t.geometry.VoxelBlockGrid, config: FuseConfig) -> Mesh:
-    if grid.hashmap().size() == 0:
-        return Mesh.empty()
-    mesh = grid.extract_triangle_mesh(weight_threshold=float(config.weight_threshold)).cpu()
-    if "positions" not in mesh.vertex or mesh.vertex.positions.shape[0] == 0 or "indices" not in mesh.triangle:
-        return Mesh.empty()
-    vertices = mesh.vertex.positions.numpy().astype(np.float64)
-    triangles = mesh.triangle.indices.numpy().astype(np.int64)
-    if "colors" in mesh.vertex:
-        colors = np.clip(mesh.vertex.colors.numpy().astype(np.float64), 0.0, 1.0)
-    else:
-        colors = np.zeros_like(vertices)
-    return Mesh(vertices, triangles, colors)
 
 
 # ----------------------------------------------------------------------------------------- clean-up

@@ -21,7 +21,7 @@ import logging
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -33,7 +33,8 @@ from recon.errors import ConfigError, InputError
 from recon.geometry import backproject, invert_pose, make_pose, nearest_indices, rotation_angle_deg, so3_exp, so3_log
 from recon.loops import appearance_descriptor, depth_overlap, positive_definite
 from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
-from recon.types import Frame, PairResult, Sequence
+from recon.tsdf import TsdfVolume
+from recon.types import Frame, Intrinsics, PairResult, Sequence
 
 __all__ = [
     "EdgeEstimate",
@@ -256,6 +257,7 @@ def _odometry_stage(
             float(config.refine_depth_max),
             criteria,
             _ODOMETRY_METHODS[method],
+            o3d.t.pipelines.odometry.OdometryLossParams(config.refine_depth_outlier, config.refine_depth_huber),
         )
     except RuntimeError as exc:  # Open3D raises on degenerate systems (too few correspondences)
         return init, 0.0, f"odometry failed: {exc}"
@@ -497,16 +499,21 @@ class RefinedRegistration(PairwiseMethodBase):
             elif from_guess:
                 return out  # an unrefined guess is no measurement
         out.T = T
-        ov = depth_overlap(frame_a, frame_b, T, self.tolerance, self.tolerance_rel, cfg.overlap_stride)
+        ov, out.check_reason = self.check(frame_a, frame_b, T)
         out.overlap, out.quality, out.residual = ov, ov.overlap, ov.residual
+        out.passed = not out.check_reason
+        return out
+
+    def check(self, frame_a: Frame, frame_b: Frame, T_a_b: np.ndarray) -> tuple[Any, str]:
+        """(``depth_overlap`` of b in a under ``T_a_b``, why it fails the geometric check or '' when it passes)."""
+        cfg = self.config
+        ov = depth_overlap(frame_a, frame_b, T_a_b, self.tolerance, self.tolerance_rel, cfg.overlap_stride)
         problems = []
         if ov.overlap < cfg.min_overlap:
             problems.append(f"depth overlap {ov.overlap:.3f} < {cfg.min_overlap}")
         if not ov.residual <= cfg.max_residual:
             problems.append(f"depth residual {ov.residual:.4f} m > {cfg.max_residual}")
-        out.passed = not problems
-        out.check_reason = "geometric check: " + "; ".join(problems) if problems else ""
-        return out
+        return ov, ("geometric check: " + "; ".join(problems) if problems else "")
 
 
 @dataclass
@@ -654,6 +661,7 @@ def _check_config(config: RegisterConfig) -> None:
     if config.keyframe_every < 1 or config.keyframe_max_gap < 1:
         raise ConfigError("register.keyframe_every and register.keyframe_max_gap must be >= 1")
     refine_stages(config.refine_method)
+    refine_stages(config.model_method)
     if not config.refine_icp_voxels or min(config.refine_icp_voxels) <= 0 or config.refine_icp_distance <= 0:
         raise ConfigError("register.refine_icp_voxels must be non-empty and positive, refine_icp_distance > 0")
     if config.refine_width < 16 or not config.refine_iterations:
@@ -769,13 +777,13 @@ def register_sequence(
     n = len(timestamps)
     refined = RefinedRegistration(method, config, loops)
     selector = _Selector(frames, n, config, loops)
-    builder = _GraphBuilder(refined, config)
+    builder = _GraphBuilder(refined, config, frames)
     for f, frame in selector:
         builder.add(f, frame)
         if progress is not None:
             progress(f + 1, n)
     seconds = {"keyframes_and_edges": time.perf_counter() - start}
-    tracked = dict(selector.tracked)
+    tracked = {**selector.tracked, **builder.tracked}
     if config.intermediate == "odometry" and config.keyframe_policy != "motion":
         t0 = time.perf_counter()
         tracked.update(_track_between(frames, builder, config))
@@ -814,15 +822,24 @@ def register_sequence(
 class _GraphBuilder:
     """Adds keyframes one at a time: registers them to their predecessors, chains poses, bridges, segments."""
 
-    def __init__(self, method: RefinedRegistration, config: RegisterConfig) -> None:
-        self.method, self.config = method, config
+    def __init__(self, method: RefinedRegistration, config: RegisterConfig, frames: FrameGetter) -> None:
+        self.method, self.config, self.frames = method, config, frames
         self.keyframes: list[int] = []
         self.segments: list[int] = []
         self.poses: list[np.ndarray] = []
         self.descriptors: list[np.ndarray] = []
         self.edges: list[RegisteredEdge] = []
         self.failures: list[dict[str, Any]] = []
-        self.counts: dict[str, int] = {"odometry": 0, "skip": 0, "bridge": 0, "odometry_failed": 0, "skip_failed": 0}
+        self.counts: dict[str, int] = {
+            "odometry": 0,
+            "skip": 0,
+            "bridge": 0,
+            "odometry_failed": 0,
+            "skip_failed": 0,
+            "model_tracked": 0,
+        }
+        self.tracker = _ModelTracker(config) if config.track_model and config.refine else None
+        self.tracked: dict[int, tuple[int, np.ndarray]] = {}  # frames between keyframes tracked against the model
         self.window: list[Frame] = []  # the last two keyframes
         self.last_motion: tuple[np.ndarray, int] | None = None  # (T_{k-1}_k, frame gap) of the last good pair
         self.last_linked = 0
@@ -842,6 +859,8 @@ class _GraphBuilder:
             inits.append(None)
         estimates = self.method.estimate_many(pairs, inits)
         consecutive, skip = estimates[0], (estimates[1] if len(estimates) > 1 else None)
+        if self.tracker is not None:
+            consecutive = self._track_model(prev, frame, consecutive)
         self._record(prev.index, f, consecutive, "odometry")
         if skip is not None:
             self._record(self.window[0].index, f, skip, "skip")
@@ -873,8 +892,54 @@ class _GraphBuilder:
             self.last_linked = f
         self._append(f, frame, segment, pose)
 
+    def _track_model(self, prev: Frame, frame: Frame, estimate: EdgeEstimate) -> EdgeEstimate:
+        """Track the frames after keyframe ``prev`` up to keyframe ``frame`` against the model.
+
+        Each frame starts from the last one's model pose moved by an even share of the edge's motion; those
+        accepted are fused and, while the model is mature (``model_min_frames``), recorded (``self.tracked``)
+        relative to ``prev``. Returns ``estimate`` with the relative pose of the two keyframes' model poses where
+        ``frame``'s tracking is accepted and passes the geometric check and the model was mature; else
+        ``estimate`` unchanged. When the edge failed or ``frame`` was not tracked, the model restarts from
+        ``frame``, so that only poses consistent with it are ever fused into it.
+        """
+        tracker = self.tracker
+        assert tracker is not None
+        if not estimate.success:
+            tracker.restart(frame)
+            return estimate
+        T_model_prev = T_model = tracker.pose
+        step = scale_motion(estimate.result.T_a_b, 1.0 / (frame.index - prev.index))
+        for g in range(prev.index + 1, frame.index):
+            T_model = T_model @ step
+            between = self.frames(g)
+            if between is not None and valid_depth_pixels(between) >= self.config.min_depth_pixels:
+                mature = tracker.mature
+                tracked = tracker.track(between, T_model)
+                if tracked is not None:
+                    T_model = tracked
+                    if mature:
+                        self.tracked[g] = (prev.index, invert_pose(T_model_prev) @ T_model)
+        mature = tracker.mature
+        tracked = tracker.track(frame, T_model @ step)
+        problem = "not tracked"
+        if tracked is not None:
+            T = invert_pose(T_model_prev) @ tracked
+            overlap, problem = self.method.check(prev, frame, T)
+        if problem:
+            logger.debug("keyframe %d: frame-to-model pose not used (%s); the model restarts", frame.index, problem)
+            tracker.restart(frame)
+            return estimate
+        tracker.pose = tracked
+        if not mature:
+            return estimate
+        self.counts["model_tracked"] += 1
+        result = replace(estimate.result, T_a_b=T)
+        return replace(estimate, result=result, quality=overlap.overlap, residual=overlap.residual)
+
     def _start_segment(self, f: int, frame: Frame, segment: int) -> None:
         self.last_motion, self.last_linked = None, f
+        if self.tracker is not None:
+            self.tracker.restart(frame)
         self._append(f, frame, segment, np.eye(4))
 
     def _append(self, f: int, frame: Frame, segment: int, pose: np.ndarray) -> None:
@@ -912,6 +977,79 @@ class _GraphBuilder:
             {"kind": "bridged", "frames": [i, j], "reason": f"bridged with constant velocity: {reason}"}
         )
         logger.warning("keyframes %d-%d: bridged with constant velocity (%s)", i, j, reason)
+
+
+_MODEL_MIN_COVERAGE = 0.5
+"""Frame-to-model tracking needs the model's ray cast to cover this fraction of the frame's valid depth."""
+
+
+class _ModelTracker:
+    """Frame-to-model tracking (``register.track_model``): a TSDF (``recon.tsdf.TsdfVolume``) of the frames
+    tracked since the model last (re)started, in the model's own world frame (that first frame's camera).
+
+    ``pose`` is the last keyframe's pose in that frame. Frames are fused and ray cast at the odometry's
+    resolution (``refine_width``) and tracked by ``refine_pose`` with ``model_method`` and the tighter
+    ``model_depth_outlier``. Only accepted poses are fused, so a wrong pose never enters the model.
+    """
+
+    def __init__(self, config: RegisterConfig) -> None:
+        self.config = config
+        self.volume: TsdfVolume | None = None
+        self.pose = np.eye(4)
+
+    @property
+    def mature(self) -> bool:
+        """Whether the model holds ``model_min_frames`` frames, so that its poses are used."""
+        return self.volume is not None and self.volume.frames_integrated >= self.config.model_min_frames
+
+    def restart(self, frame: Frame) -> None:
+        """A new model holding only ``frame``, at the identity."""
+        cfg = self.config
+        self.volume = TsdfVolume(cfg.model_voxel_size, cfg.model_trunc_voxel_multiplier, 0.0, cfg.refine_depth_max)
+        self.pose = np.eye(4)
+        self._integrate(frame, self.pose)
+
+    def track(self, frame: Frame, T_model_guess: np.ndarray) -> np.ndarray | None:
+        """``frame``'s pose in the model frame, tracked against the model ray cast at ``T_model_guess``, and fused;
+        None (nothing fused) when the cast covers too little of the frame or the odometry is not accepted
+        (``refine_pose``'s fitness and ``refine_max_*`` bounds)."""
+        assert self.volume is not None
+        cfg = self.config
+        color, depth, intr = self._view(frame)
+        weight = min(cfg.model_weight_threshold, float(self.volume.frames_integrated))
+        model_color, model_depth = self.volume.ray_cast(T_model_guess, intr, depth, weight)
+        # The fitness counts the frame's pixels with a match; the model's view may cover less of the frame (parts
+        # not yet fused, ray-cast pixels dropped), which lowers the fitness a correct pose reaches in proportion.
+        coverage = min(1.0, np.count_nonzero(model_depth) / max(np.count_nonzero(depth), 1))
+        if coverage < _MODEL_MIN_COVERAGE:
+            logger.debug("frame %d: frame-to-model tracking not used: model coverage %.2f", frame.index, coverage)
+            return None
+        model_view = Frame(-1, frame.timestamp, model_color, model_depth, intr)
+        view = Frame(frame.index, frame.timestamp, color, depth, intr)
+        track_cfg = replace(
+            cfg,
+            refine_method=cfg.model_method,
+            refine_min_fitness=cfg.refine_min_fitness * coverage,
+            refine_depth_outlier=cfg.model_depth_outlier,
+            refine_depth_huber=cfg.model_depth_outlier / 2,
+        )
+        ref = refine_pose(model_view, view, np.eye(4), track_cfg)
+        if not ref.accepted:
+            logger.debug("frame %d: frame-to-model tracking not used: %s", frame.index, ref.reason)
+            return None
+        T_model = T_model_guess @ ref.T_a_b
+        self.volume.integrate(color, depth, T_model, intr)
+        return T_model
+
+    def _integrate(self, frame: Frame, T_model: np.ndarray) -> None:
+        assert self.volume is not None
+        color, depth, intr = self._view(frame)
+        self.volume.integrate(color, depth, T_model, intr)
+
+    def _view(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
+        """(colour, depth, intrinsics) of ``frame`` at the odometry's resolution (``_subsample``)."""
+        cfg = self.config
+        return _subsample(frame, min(1.0, cfg.refine_width / frame.depth.shape[1]), cfg.refine_depth_max)
 
 
 def _track_between(

@@ -12,8 +12,9 @@ import pytest
 from recon.config import RegisterConfig
 from recon.errors import ConfigError
 from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp
+from recon.pairwise import make_method
 from recon.pairwise.base import PairwiseMethodBase
-from recon.register import RefinedRegistration, refine_pose, refine_stages
+from recon.register import RefinedRegistration, _ModelTracker, refine_pose, refine_stages, register_sequence
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, PairResult
 
@@ -131,3 +132,58 @@ def test_a_failed_base_method_uses_the_guess_and_reports_both_reasons(pair: tupl
     )[0]
     assert not failed.success
     assert "no correspondences" in failed.result.reason and "motion guess" in failed.result.reason
+
+
+def test_the_model_tracks_a_near_guess_and_rejects_a_far_one(
+    pair: tuple[Frame, Frame, np.ndarray],
+) -> None:
+    """Frame-to-model tracking: a pose 2 cm off is pulled to within 1 cm of the truth (point-to-plane odometry at
+    160 pixels against a model of one frame 8 cm away) and the frame joins the model; a guess 30 cm off moves
+    beyond the odometry's bounds, so the frame is neither tracked nor fused."""
+    frame_a, frame_b, truth = pair
+    tracker = _ModelTracker(RegisterConfig())
+    tracker.restart(frame_a)
+    assert tracker.volume is not None and tracker.volume.frames_integrated == 1
+    assert tracker.track(frame_b, perturbed(truth, 0.3, 10.0)) is None
+    assert tracker.volume.frames_integrated == 1
+    tracked = tracker.track(frame_b, perturbed(truth, 0.02, 1.0))
+    assert tracked is not None
+    metres, degrees = pose_error(tracked, truth)
+    assert metres < 0.01 and degrees < 0.3
+    assert tracker.volume.frames_integrated == 2
+
+
+@pytest.fixture(scope="module")
+def noisy_room() -> SyntheticSequence:
+    """31 frames at 320 x 240 with Kinect-like depth noise (4 mm at 1 m, growing with depth squared)."""
+    return render_sequence(SyntheticConfig(n_frames=31, width=320, height=240, depth_noise_std=0.004))
+
+
+def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_between(
+    noisy_room: SyntheticSequence,
+) -> None:
+    """Each consecutive keyframe edge comes from the model and every frame between keyframes is tracked against
+    it, close to the truth."""
+    seq = noisy_room.to_sequence()
+    config = RegisterConfig(track_model=True, model_min_frames=1)
+    result = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
+    odometry = [e for e in result.edges if e.origin == "odometry"]
+    assert len(odometry) == len(result.keyframes) - 1 == result.counts["model_tracked"]
+    assert set(result.tracked_frames.tolist()) == set(range(31)) - set(result.keyframes.tolist())
+    poses = noisy_room.poses
+    for f, anchor, T in zip(result.tracked_frames, result.tracked_anchor, result.tracked_relative, strict=True):
+        metres, degrees = pose_error(T, invert_pose(poses[anchor]) @ poses[f])
+        assert metres < 0.025 and degrees < 0.5, (f, metres, degrees)
+    untracked = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), RegisterConfig())
+    assert untracked.counts["model_tracked"] == 0 and len(untracked.tracked_frames) == 0
+
+
+def test_a_young_model_tracks_but_its_poses_are_not_used(noisy_room: SyntheticSequence) -> None:
+    """Until the model holds ``model_min_frames`` frames, edges stay frame to frame and the frames between are
+    left to interpolation; from then on the model's poses are used."""
+    seq = noisy_room.to_sequence()
+    config = RegisterConfig(track_model=True, model_min_frames=10)
+    result = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
+    # The model holds keyframe 0 and frames 1-4 when keyframe 5 is tracked, frames 0-9 at keyframe 10.
+    assert result.counts["model_tracked"] == len([k for k in result.keyframes if k >= 10])
+    assert set(result.tracked_frames.tolist()) == {f for f in range(10, 31)} - set(result.keyframes.tolist())

@@ -61,6 +61,7 @@ VARIANTS: dict[str, list[str]] = {
     "full": [],
     "no-loops": ["loops.enabled=false"],
     "no-train": ["train.steps=0"],
+    "model-tracking": ["register.track_model=true"],
     "odometry-chain": [
         "register.method=odometry-hybrid",
         "register.keyframe_every=1",

@@ -1,0 +1,57 @@
+"""The TSDF volume: a ray cast of frames fused at their exact poses reproduces a held-out frame's depth and colour."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
+from recon.tsdf import TsdfVolume
+
+HELD_OUT = 10
+
+
+@pytest.fixture(scope="module")
+def sequence() -> SyntheticSequence:
+    """20 frames at 320 x 240 over 40 degrees of the synthetic loop (exact poses and depth)."""
+    return render_sequence(SyntheticConfig(n_frames=20, width=320, height=240, deg_per_frame=2.0))
+
+
+@pytest.fixture(scope="module")
+def volume(sequence: SyntheticSequence) -> TsdfVolume:
+    """Every frame but ``HELD_OUT`` fused at 1 cm."""
+    volume = TsdfVolume(0.01, 4.0, 0.1, 5.0, block_count=4000)
+    for k in range(len(sequence.poses)):
+        if k != HELD_OUT:
+            assert volume.integrate(sequence.colors[k], sequence.depths[k], sequence.poses[k], sequence.intrinsics)
+    return volume
+
+
+@pytest.mark.parametrize(("width", "color_error"), [(320, 1.5), (160, 6.0)])
+def test_ray_cast_reproduces_a_held_out_view(
+    sequence: SyntheticSequence, volume: TsdfVolume, width: int, color_error: float
+) -> None:
+    view = render_sequence(
+        SyntheticConfig(n_frames=HELD_OUT + 1, width=width, height=width * 3 // 4, deg_per_frame=2.0)
+    )
+    assert np.allclose(view.poses[HELD_OUT], sequence.poses[HELD_OUT])
+    truth_depth, truth_color = view.depths[HELD_OUT], view.colors[HELD_OUT].astype(np.float64)
+    color, depth = volume.ray_cast(sequence.poses[HELD_OUT], view.intrinsics, sequence.depths[HELD_OUT], 1.0)
+    assert depth.shape == truth_depth.shape and color.shape == truth_color.shape and color.dtype == np.uint8
+    both = (depth > 0) & (truth_depth > 0)
+    assert both.mean() > 0.9 * (truth_depth > 0).mean()  # the fused frames see almost all of the view
+    # Open3D's cast finds the surface to within a voxel (1 cm; see recon.tsdf), and the colour shows that its pixel
+    # centres are recon's: at the fused frames' size a half-pixel shift doubles the colour error (1 -> 2).
+    assert np.median(np.abs(depth[both] - truth_depth[both])) < 0.01
+    assert np.median(np.abs(color[both].astype(np.float64) - truth_color[both])) <= color_error
+
+
+def test_ray_cast_of_an_empty_volume_or_view_is_blank(sequence: SyntheticSequence, volume: TsdfVolume) -> None:
+    empty = TsdfVolume(0.01, 4.0, 0.1, 5.0)
+    color, depth = empty.ray_cast(sequence.poses[0], sequence.intrinsics, sequence.depths[0], 1.0)
+    assert not depth.any() and not color.any()
+    assert empty.extract_mesh(1.0).is_empty
+    assert not empty.integrate(sequence.colors[0], np.zeros_like(sequence.depths[0]), np.eye(4), sequence.intrinsics)
+    # Voxels need more observations than any voxel has: no surface.
+    _, depth = volume.ray_cast(sequence.poses[HELD_OUT], sequence.intrinsics, sequence.depths[HELD_OUT], 100.0)
+    assert not depth.any()
