@@ -1007,7 +1007,8 @@ class _ModelTracker:
         cfg = self.config
         self.volume = TsdfVolume(cfg.model_voxel_size, cfg.model_trunc_voxel_multiplier, 0.0, cfg.refine_depth_max)
         self.pose = np.eye(4)
-        self._integrate(frame, self.pose)
+        color, depth, intr = self._view(frame)
+        self.volume.integrate(color, depth, self.pose, intr)
 
     def track(self, frame: Frame, T_model_guess: np.ndarray) -> np.ndarray | None:
         """``frame``'s pose in the model frame, tracked against the model ray cast at ``T_model_guess``, and fused;
@@ -1019,7 +1020,7 @@ class _ModelTracker:
         weight = min(cfg.model_weight_threshold, float(self.volume.frames_integrated))
         model_color, model_depth = self.volume.ray_cast(T_model_guess, intr, depth, weight)
         # The fitness counts the frame's pixels with a match; the model's view may cover less of the frame (parts
-        # not yet fused, ray-cast pixels dropped), which lowers the fitness a correct pose reaches in proportion.
+        # not yet fused), which lowers the fitness a correct pose reaches in proportion.
         coverage = min(1.0, np.count_nonzero(model_depth) / max(np.count_nonzero(depth), 1))
         if coverage < _MODEL_MIN_COVERAGE:
             logger.debug("frame %d: frame-to-model tracking not used: model coverage %.2f", frame.index, coverage)
@@ -1040,11 +1041,6 @@ class _ModelTracker:
         T_model = T_model_guess @ ref.T_a_b
         self.volume.integrate(color, depth, T_model, intr)
         return T_model
-
-    def _integrate(self, frame: Frame, T_model: np.ndarray) -> None:
-        assert self.volume is not None
-        color, depth, intr = self._view(frame)
-        self.volume.integrate(color, depth, T_model, intr)
 
     def _view(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
         """(colour, depth, intrinsics) of ``frame`` at the odometry's resolution (``_subsample``)."""
