@@ -358,18 +358,20 @@ class RegisterConfig:
     (the geometric check then judges the result) ..."""
     refine_guess_max_rotation_deg: float = 20.0
     """... and this many degrees."""
-    track_model: bool = False
-    """Frame-to-model tracking (KinectFusion's, Newcombe et al. 2011): every frame from one keyframe to the next
-    is tracked by odometry against a ray cast of a TSDF of the frames tracked before it, starting from an even
-    share of the keyframe edge's motion (learned, refined frame to frame), and fused into it when accepted.
-    The consecutive keyframe edge then takes the two keyframes' model poses; the frames between keep theirs
-    (relative to the keyframe, composed with its optimised pose). Where a keyframe is not tracked, the edge
-    stays frame to frame and the model restarts from that keyframe. Needs ``refine``.
-
-    Off by default: it helps long sequences and hurts short ones, at about twice the register stage's time.
-    ATE cm (SE3, train.steps=0) off / on: RedKitchen 1000 frames 3.71 / 3.29 (chained keyframes 4.69 / 3.28;
-    its ground truth is itself KinectFusion's frame-to-model tracking), SUN3D fragment-2 0.73 / 0.87,
-    fragment-1 2.20 / 2.35, TUM fr1/desk 9 frames 0.23 / 0.23."""
+    track_model: bool = True
+    """Frame-to-model tracking (KinectFusion's, Newcombe et al. 2011) on sequences of at least
+    ``model_min_sequence_frames``: every frame from one keyframe to the next is tracked by odometry against a
+    ray cast of a TSDF of the frames tracked before it, starting from an even share of the keyframe edge's
+    motion (learned, refined frame to frame), and fused into it when accepted. The consecutive keyframe edge
+    then takes the two keyframes' model poses (and replaces the frame-to-frame skip edge), and the frames
+    between keep theirs (relative to the keyframe, composed with its optimised pose). Where a keyframe is not
+    tracked, the edge stays frame to frame and the model restarts from that keyframe. Needs ``refine``."""
+    model_min_sequence_frames: int = 300
+    """Frame-to-model tracking runs on sequences of at least this many frames (0: always). ATE cm (SE3,
+    train.steps=0) without / with it: RedKitchen 1000 frames 3.71 / 2.94 (its ground truth is itself
+    KinectFusion's tracking), SUN3D fragment-2 50 frames 0.73 / 0.90, fragment-1 2.20 / 2.35, TUM fr1/desk
+    9 frames 0.23 / 0.21, synthetic 120 frames 0.15 / 0.20: it pays where drift builds up over a long
+    sequence, not on short clips, and costs about 60% more register time (RedKitchen 5.4 fps with it)."""
     model_method: str = "point-to-plane"
     """Frame-to-model tracking: the refinement stages (as ``refine_method``) against the model's ray cast.
     ``hybrid`` lost track on RedKitchen (80 cm ATE, tracking every frame): the cast's colour is too blurred."""

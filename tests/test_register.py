@@ -153,6 +153,17 @@ def test_the_model_tracks_a_near_guess_and_rejects_a_far_one(
     assert tracker.volume.frames_integrated == 2
 
 
+class _Truth(PairwiseMethodBase):
+    """A pairwise method that answers the true relative pose of the frames' ground truth."""
+
+    name = "truth"
+
+    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+        assert frame_a.T_world_cam is not None and frame_b.T_world_cam is not None
+        T = invert_pose(frame_a.T_world_cam) @ frame_b.T_world_cam
+        return PairResult(T, True, confidence=0.9, information=np.eye(6))
+
+
 @pytest.fixture(scope="module")
 def noisy_room() -> SyntheticSequence:
     """31 frames at 320 x 240 with Kinect-like depth noise (4 mm at 1 m, growing with depth squared)."""
@@ -165,8 +176,8 @@ def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_betwee
     """Each consecutive keyframe edge comes from the model and every frame between keyframes is tracked against
     it, close to the truth."""
     seq = noisy_room.to_sequence()
-    config = RegisterConfig(track_model=True, model_min_frames=1)
-    result = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
+    config = RegisterConfig(model_min_sequence_frames=0, model_min_frames=1)
+    result = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), config)
     odometry = [e for e in result.edges if e.origin == "odometry"]
     assert len(odometry) == len(result.keyframes) - 1 == result.counts["model_tracked"]
     assert set(result.tracked_frames.tolist()) == set(range(31)) - set(result.keyframes.tolist())
@@ -174,15 +185,17 @@ def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_betwee
     for f, anchor, T in zip(result.tracked_frames, result.tracked_anchor, result.tracked_relative, strict=True):
         metres, degrees = pose_error(T, invert_pose(poses[anchor]) @ poses[f])
         assert metres < 0.025 and degrees < 0.5, (f, metres, degrees)
-    untracked = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), RegisterConfig())
+    # By default a sequence this short (31 < model_min_sequence_frames) is registered frame to frame.
+    untracked = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), RegisterConfig())
     assert untracked.counts["model_tracked"] == 0 and len(untracked.tracked_frames) == 0
+    assert untracked.counts["skip"] > 0 == result.counts["skip"]  # model-tracked edges replace the skip edges
 
 
 def test_a_young_model_tracks_but_its_poses_are_not_used(noisy_room: SyntheticSequence) -> None:
     """Until the model holds ``model_min_frames`` frames, edges stay frame to frame and the frames between are
     left to interpolation; from then on the model's poses are used."""
     seq = noisy_room.to_sequence()
-    config = RegisterConfig(track_model=True, model_min_frames=10)
+    config = RegisterConfig(model_min_sequence_frames=0, model_min_frames=10)
     result = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
     # The model holds keyframe 0 and frames 1-4 when keyframe 5 is tracked, frames 0-9 at keyframe 10.
     assert result.counts["model_tracked"] == len([k for k in result.keyframes if k >= 10])

@@ -61,7 +61,8 @@ VARIANTS: dict[str, list[str]] = {
     "full": [],
     "no-loops": ["loops.enabled=false"],
     "no-train": ["train.steps=0"],
-    "model-tracking": ["register.track_model=true"],
+    "no-model-tracking": ["register.track_model=false"],
+    "model-tracking-always": ["register.model_min_sequence_frames=0"],
     "odometry-chain": [
         "register.method=odometry-hybrid",
         "register.keyframe_every=1",
