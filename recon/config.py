@@ -367,10 +367,10 @@ class RegisterConfig:
     between keep theirs (relative to the keyframe, composed with its optimised pose). Where a keyframe is not
     tracked, the edge stays frame to frame and the model restarts from that keyframe. Needs ``refine``."""
     model_min_sequence_frames: int = 300
-    """Frame-to-model tracking runs on sequences of at least this many frames (0: always). ATE cm (SE3,
-    train.steps=0) without / with it: RedKitchen 1000 frames 3.71 / 2.94 (its ground truth is itself
-    KinectFusion's tracking), SUN3D fragment-2 50 frames 0.73 / 0.90, fragment-1 2.20 / 2.35, TUM fr1/desk
-    9 frames 0.23 / 0.21, synthetic 120 frames 0.15 / 0.20: it pays where drift builds up over a long
+    """Frame-to-model tracking runs on sequences of at least this many frames (0: always). ATE cm (SE3, the
+    reconstruct benchmark) without / with it: RedKitchen 1000 frames 3.71 / 2.95 (its ground truth is itself
+    KinectFusion's tracking), SUN3D fragment-2 50 frames 0.73 / 0.89, fragment-1 2.20 / 2.33, TUM fr1/desk
+    9 frames 0.23 / 0.23, synthetic 120 frames 0.15 / 0.46: it pays where drift builds up over a long
     sequence, not on short clips, and costs about 60% more register time (RedKitchen 5.4 fps with it)."""
     model_method: str = "point-to-plane"
     """Frame-to-model tracking: the refinement stages (as ``refine_method``) against the model's ray cast.
@@ -379,7 +379,7 @@ class RegisterConfig:
     """Frame-to-model tracking: ``refine_depth_outlier`` against the model (``refine_depth_huber`` is half of it).
     A TSDF's silhouettes bulge into the band behind objects; those few pixels, 1-45 cm off, pulled a pose on
     the synthetic room, tracked from the truth, 1.2 cm off at the default 7 cm, 0.2 mm at 2 cm. RedKitchen ATE
-    at 2 / 3 / 4 cm: 3.29 / 3.52 / 3.42 cm."""
+    at 2 / 3 / 4 cm (with the skip edges then kept): 3.29 / 3.52 / 3.42 cm."""
     model_min_frames: int = 10
     """Frame-to-model tracking: a model of fewer frames tracks and grows, but its poses are not used (edges
     stay frame to frame, the frames between interpolated): it averages little noise yet, and its ray cast is
