@@ -138,7 +138,7 @@ def test_the_model_tracks_a_near_guess_and_rejects_a_far_one(
     pair: tuple[Frame, Frame, np.ndarray],
 ) -> None:
     """Frame-to-model tracking: a pose 2 cm off is pulled to within 1 cm of the truth (point-to-plane odometry at
-    160 pixels against a model of one frame 8 cm away) and the frame joins the model; a guess 30 cm off moves
+    320 pixels against a model of one frame 8 cm away) and the frame joins the model; a guess 30 cm off moves
     beyond the odometry's bounds, so the frame is neither tracked nor fused."""
     frame_a, frame_b, truth = pair
     tracker = _ModelTracker(RegisterConfig())
@@ -174,7 +174,7 @@ def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_betwee
     noisy_room: SyntheticSequence,
 ) -> None:
     """Each consecutive keyframe edge comes from the model and every frame between keyframes is tracked against
-    it, close to the truth."""
+    it, within 2.5 cm of the truth (the first edges, against a model of a few frames, are the worst)."""
     seq = noisy_room.to_sequence()
     config = RegisterConfig(model_min_sequence_frames=0, model_min_frames=1)
     result = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), config)
