@@ -777,7 +777,8 @@ def register_sequence(
     n = len(timestamps)
     refined = RefinedRegistration(method, config, loops)
     selector = _Selector(frames, n, config, loops)
-    builder = _GraphBuilder(refined, config, frames, track_model=n >= config.model_min_sequence_frames)
+    track_model = config.track_model and config.refine and n >= config.model_min_sequence_frames
+    builder = _GraphBuilder(refined, config, frames, track_model)
     for f, frame in selector:
         builder.add(f, frame)
         if progress is not None:
@@ -840,7 +841,7 @@ class _GraphBuilder:
             "skip_failed": 0,
             "model_tracked": 0,
         }
-        self.tracker = _ModelTracker(config) if track_model and config.track_model and config.refine else None
+        self.tracker = _ModelTracker(config) if track_model else None
         self.tracked: dict[int, tuple[int, np.ndarray]] = {}  # frames between keyframes tracked against the model
         self.window: list[Frame] = []  # the last two keyframes
         self.last_motion: tuple[np.ndarray, int] | None = None  # (T_{k-1}_k, frame gap) of the last good pair
