@@ -427,7 +427,8 @@ class RegisterConfig:
     intermediate: str = "interpolate"
     """Poses of the frames between keyframes: ``interpolate`` (between the optimised keyframe poses, by
     timestamp: linear in translation, slerp in rotation) or ``odometry`` (RGB-D odometry to the previous
-    keyframe, composed with its optimised pose; interpolation where it fails)."""
+    keyframe, composed with its optimised pose; interpolation where it fails) for the frames that frame-to-model
+    tracking (``track_model``) did not already place."""
 
 
 @dataclass

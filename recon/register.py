@@ -787,7 +787,9 @@ def register_sequence(
     tracked = {**selector.tracked, **builder.tracked}
     if config.intermediate == "odometry" and config.keyframe_policy != "motion":
         t0 = time.perf_counter()
-        tracked.update(_track_between(frames, builder, config))
+        between = _track_between(frames, builder, config, skip=set(tracked))
+        builder.counts["odometry_tracked"] = len(between)
+        tracked.update(between)
         seconds["intermediate_odometry"] = time.perf_counter() - t0
     # A frame tracked against a keyframe of a later segment cannot exist; keep only anchors that are keyframes.
     keyset = set(builder.keyframes)
@@ -1056,9 +1058,10 @@ class _ModelTracker:
 
 
 def _track_between(
-    frames: FrameGetter, builder: _GraphBuilder, config: RegisterConfig
+    frames: FrameGetter, builder: _GraphBuilder, config: RegisterConfig, skip: set[int]
 ) -> dict[int, tuple[int, np.ndarray]]:
-    """``T_k_f`` by RGB-D odometry for the frames f between consecutive keyframes k, k' of a segment.
+    """``T_k_f`` by RGB-D odometry for the frames f between consecutive keyframes k, k' of a segment, except
+    those in ``skip`` (already tracked against the model, which is the better estimate).
 
     Each odometry starts from the chained relative pose T_k_k' interpolated at f's position (so a fast
     motion still starts near the answer); frames whose refinement is rejected are left to interpolation.
@@ -1073,6 +1076,8 @@ def _track_between(
             continue
         T_k_next = invert_pose(poses[p]) @ poses[p + 1]
         for f in range(ks[p] + 1, ks[p + 1]):
+            if f in skip:
+                continue
             frame = frames(f)
             if valid_depth_pixels(frame) < config.min_depth_pixels:
                 continue

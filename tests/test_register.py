@@ -6,6 +6,8 @@ compared with the true relative pose ``T_a_b = inv(T_world_a) T_world_b``.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -200,3 +202,19 @@ def test_a_young_model_tracks_but_its_poses_are_not_used(noisy_room: SyntheticSe
     # The model holds keyframe 0 and frames 1-4 when keyframe 5 is tracked, frames 0-9 at keyframe 10.
     assert result.counts["model_tracked"] == len([k for k in result.keyframes if k >= 10])
     assert set(result.tracked_frames.tolist()) == {f for f in range(10, 31)} - set(result.keyframes.tolist())
+
+
+def test_odometry_for_the_frames_between_keeps_the_models_poses(noisy_room: SyntheticSequence) -> None:
+    """``intermediate=odometry`` tracks only the frames the model left: those before the model is used get
+    frame-to-keyframe odometry, the model-tracked ones keep the model's pose."""
+    seq = noisy_room.to_sequence()
+    config = RegisterConfig(model_min_sequence_frames=0, model_min_frames=10)
+    model_only = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
+    both = register_sequence(
+        seq.__getitem__, seq.timestamps, make_method("identity"), replace(config, intermediate="odometry")
+    )
+    between = set(range(31)) - set(both.keyframes.tolist())
+    assert set(both.tracked_frames.tolist()) == between
+    # Frames 1-4 and 6-9, before the model holds 10 frames; the model's runs are not bit-reproducible
+    # (Open3D's ray cast and odometry differ by ~0.5 mm between runs), so the split is counted.
+    assert both.counts["odometry_tracked"] == len(between) - len(model_only.tracked_frames) == 8
