@@ -11,6 +11,7 @@ from recon.evaluate import (
     associate,
     ate,
     chamfer_error_cm,
+    depth_consistent_scale,
     format_table,
     pairwise_summary,
     rotation_error_deg,
@@ -19,7 +20,8 @@ from recon.evaluate import (
     umeyama_alignment,
     view_alignment,
 )
-from recon.geometry import make_pose, quaternion_to_matrix, so3_exp
+from recon.geometry import invert_pose, make_pose, quaternion_to_matrix, so3_exp
+from recon.synthetic import SyntheticConfig, render_sequence
 from recon.types import Trajectory
 
 
@@ -115,6 +117,22 @@ def test_view_alignment_recovers_the_rotation_of_a_straight_path() -> None:
     assert np.allclose(view_alignment(gt, est) @ T, np.eye(4), atol=1e-9)
     with pytest.raises(ValueError, match="no ground-truth"):
         view_alignment(gt, Trajectory(gt.timestamps + 100.0, est.poses))
+
+
+@pytest.mark.parametrize("stretch", [1.0, 1.25, 0.9])
+def test_depth_consistent_scale_finds_how_much_the_translations_are_stretched(stretch: float) -> None:
+    """Exact synthetic depth against its true poses whose translations are multiplied by ``stretch``: the depth
+    agrees best with them shrunk back by 1 / stretch."""
+    room = render_sequence(SyntheticConfig(n_frames=40, width=160, height=120))
+    poses = room.poses.copy()
+    poses[:, :3, 3] = poses[0, :3, 3] + stretch * (poses[:, :3, 3] - poses[0, :3, 3])
+    pairs = [(room.depths[i], room.depths[i + 8], invert_pose(poses[i]) @ poses[i + 8]) for i in range(0, 32, 4)]
+    result = depth_consistent_scale(pairs, room.intrinsics)
+    assert result.pairs == 8
+    assert result.scale == pytest.approx(1.0 / stretch, abs=0.01)
+    assert result.disagreement.min() < 0.5 * result.disagreement.max()
+    with pytest.raises(ValueError, match="no frame pairs"):
+        depth_consistent_scale([], room.intrinsics)
 
 
 def test_ate_constant_offset_without_alignment() -> None:

@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 import recon
-from recon.evaluate import ate, rotation_error_deg, rpe, view_alignment
+from recon.evaluate import ate, depth_consistent_scale, rotation_error_deg, rpe, view_alignment
+from recon.geometry import invert_pose
 from recon.io import open_sequence
 from recon.io.atomic import atomic_write_text
 from recon.io.mesh import read_mesh
@@ -90,6 +91,9 @@ GT_REFERENCE = "gt_poses_mesh"
 
 SYNTHETIC_CONFIG = SyntheticConfig(n_frames=120, width=320, height=240)
 MESH_THRESHOLD_M = 0.05
+DEPTH_SCALE_GAPS = (5, 20)
+"""Frame gaps of the pairs that check the ground truth's translations against the depth."""
+DEPTH_SCALE_PAIRS = 50
 SURFACE_SAMPLES = 200_000
 STAGES = ("train", "register", "loops", "optimize", "fuse", "export")
 
@@ -217,6 +221,26 @@ def _references(sequence: Path, observed: np.ndarray | None) -> dict[str, np.nda
     surface = read_mesh(sequence / "surface.ply")
     full = sample_surface((surface.vertices, surface.triangles), SURFACE_SAMPLES, seed=0)
     return {"observed_surface": observed, "full_surface": full}
+
+
+def ground_truth_depth_scale(sequence: Path) -> dict[str, float]:
+    """Per frame gap (``DEPTH_SCALE_GAPS``), the scale of the ground truth's translations that the frames' depth
+    agrees with best (``recon.evaluate.depth_consistent_scale`` over up to ``DEPTH_SCALE_PAIRS`` evenly spread
+    pairs): 1 when the ground truth has the depth's metric scale."""
+    seq = open_sequence(sequence)
+    out: dict[str, float] = {}
+    for gap in DEPTH_SCALE_GAPS:
+        if seq.ground_truth is None or len(seq) <= gap:
+            continue
+        starts = np.unique(np.linspace(0, len(seq) - gap - 1, DEPTH_SCALE_PAIRS).round().astype(int))
+        frames = ((seq[int(i)], seq[int(i) + gap]) for i in starts)
+        pairs = (
+            (a.depth, b.depth, invert_pose(a.T_world_cam) @ b.T_world_cam)
+            for a, b in frames
+            if a.T_world_cam is not None and b.T_world_cam is not None
+        )
+        out[str(gap)] = depth_consistent_scale(pairs, seq.intrinsics).scale
+    return out
 
 
 def _trajectory_metrics(row: RunRow, sequence: Path, run_dir: Path) -> dict[str, np.ndarray]:
@@ -378,6 +402,14 @@ def format_markdown(rows: list[RunRow], meta: dict[str, Any]) -> str:
         group = [r for r in rows if r.dataset == dataset]
         frames = next((r.frames for r in group if r.frames), None)
         lines += [f"## {dataset}" + (f" ({frames} frames)" if frames else ""), ""]
+        depth_scale = meta.get("ground_truth_depth_scale", {}).get(dataset)
+        if depth_scale:
+            found = ", ".join(f"{v:.3f} for pairs {gap} frames apart" for gap, v in depth_scale.items())
+            lines += [
+                f"Ground truth against the depth: the frames' depth agrees best with the ground truth's translations "
+                f"scaled by {found} (1: the ground truth has the depth's metric scale).",
+                "",
+            ]
         head = ["variant", "ATE SE3 cm", "ATE Sim3 cm", "Sim3 scale", "RPE cm", "RPE deg", "frames in main segment"]
         head += ["segments", "loops kept", *STAGES, "total s", "fps (no train)", "peak RSS MiB", "code"]
         lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -464,6 +496,7 @@ def merge_results(out: Path, sources: list[Path]) -> None:
     variant_order = {v: k for k, v in enumerate(ALL_VARIANTS)}
     ordered = sorted(rows.values(), key=lambda r: (dataset_order.get(r.dataset, 99), variant_order.get(r.variant, 99)))
     meta = {**metas[0], "started": ", ".join(m["started"] for m in metas), "sources": metas}
+    meta["ground_truth_depth_scale"] = {k: v for m in metas for k, v in m.get("ground_truth_depth_scale", {}).items()}
     out.mkdir(parents=True, exist_ok=True)
     write_results(out, ordered, meta)
 
@@ -511,6 +544,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             sequence = (args.data / folder).resolve()
         references = _references(sequence, observed)
+        meta.setdefault("ground_truth_depth_scale", {})[dataset] = ground_truth_depth_scale(sequence)
         for variant in variants:
             print(
                 f"[{time.strftime('%H:%M:%S')}] {dataset} / {variant} (load {os.getloadavg()[0]:.1f}) ...", flush=True
