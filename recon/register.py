@@ -237,13 +237,28 @@ def _make_cloud(frame: Frame, config: RegisterConfig, voxel: float, colored: boo
 _CLOUDS = _CloudCache()
 
 
+def pair_depth_max(frame_a: Frame, frame_b: Frame, config: RegisterConfig) -> float:
+    """The odometry's depth limit for a pair, metres: ``refine_depth_max``, raised to the
+    ``refine_depth_keep`` quantile of either frame's valid depth where that lies beyond it (a scene mostly
+    farther than the limit), at most to ``refine_depth_max_far``."""
+    limit = config.refine_depth_max
+    if config.refine_depth_keep > 0:
+        for frame in (frame_a, frame_b):
+            depth = np.asarray(frame.depth)[::8, ::8]
+            valid = depth[np.isfinite(depth) & (depth > 0)]
+            if len(valid):
+                limit = max(limit, float(np.quantile(valid, config.refine_depth_keep)))
+    return min(limit, max(config.refine_depth_max, config.refine_depth_max_far))
+
+
 def _odometry_stage(
     frame_a: Frame, frame_b: Frame, init: np.ndarray, method: str, config: RegisterConfig
 ) -> tuple[np.ndarray, float, str]:
     """(T_a_b, inlier fraction of b's valid depth pixels, error message or '') of tensor RGB-D odometry."""
     scale = min(1.0, config.refine_width / frame_b.depth.shape[1])
-    source, K, valid_b = _odometry_image(frame_b, scale, config.refine_depth_max)
-    target, _, _ = _odometry_image(frame_a, scale, config.refine_depth_max)
+    depth_max = pair_depth_max(frame_a, frame_b, config)
+    source, K, valid_b = _odometry_image(frame_b, scale, depth_max)
+    target, _, _ = _odometry_image(frame_a, scale, depth_max)
     if valid_b <= 0:
         return init, 0.0, "frame b has no valid depth"
     criteria = [o3d.t.pipelines.odometry.OdometryConvergenceCriteria(int(n)) for n in config.refine_iterations]
@@ -254,7 +269,7 @@ def _odometry_stage(
             o3d.core.Tensor(K, o3d.core.float64),
             o3d.core.Tensor(init),
             1.0,
-            float(config.refine_depth_max),
+            depth_max,
             criteria,
             _ODOMETRY_METHODS[method],
             o3d.t.pipelines.odometry.OdometryLossParams(config.refine_depth_outlier, config.refine_depth_huber),

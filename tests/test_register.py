@@ -16,7 +16,14 @@ from recon.errors import ConfigError
 from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp
 from recon.pairwise import make_method
 from recon.pairwise.base import PairwiseMethodBase
-from recon.register import RefinedRegistration, _ModelTracker, refine_pose, refine_stages, register_sequence
+from recon.register import (
+    RefinedRegistration,
+    _ModelTracker,
+    pair_depth_max,
+    refine_pose,
+    refine_stages,
+    register_sequence,
+)
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, PairResult
 
@@ -69,6 +76,42 @@ def test_each_refinement_recovers_the_true_pose_from_a_perturbed_start(
     # ICP on 2 cm voxels of 160-pixel-wide clouds is biased by a few millimetres on this room.
     assert metres < 0.006 and degrees < 0.3, (method, metres, degrees)
     assert ref.fitness > 0.8
+
+
+def test_the_depth_limit_rises_only_for_a_scene_mostly_beyond_it(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """``refine_depth_max`` (3 m) holds while half of each frame's depth lies within it; otherwise the limit is
+    the farther frame's median depth, at most ``refine_depth_max_far`` (4 m)."""
+    frame_a, _, _ = pair
+    config = RegisterConfig()
+
+    def flat(depth: float) -> Frame:
+        return replace(frame_a, depth=np.full_like(frame_a.depth, depth))
+
+    assert pair_depth_max(flat(2.0), flat(2.0), config) == 3.0
+    assert pair_depth_max(flat(2.0), flat(3.5), config) == pytest.approx(3.5)
+    assert pair_depth_max(flat(5.0), flat(2.0), config) == 4.0
+    assert pair_depth_max(flat(3.5), flat(3.5), replace(config, refine_depth_keep=0.0)) == 3.0
+
+
+def test_a_scene_beyond_the_depth_limit_is_still_refined(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """The room at twice its size (depth and motion doubled), without its depth nearer than 3 m: at the fixed
+    3 m limit nothing is left to refine with; the raised limit recovers the pose."""
+    frame_a, frame_b, truth = pair
+
+    def far(frame: Frame) -> Frame:
+        depth = 2.0 * frame.depth
+        return replace(frame, depth=np.where(depth > 3.0, depth, 0.0).astype(np.float32))
+
+    far_a, far_b = far(frame_a), far(frame_b)
+    far_truth = truth.copy()
+    far_truth[:3, 3] *= 2.0
+    start = perturbed(far_truth, 0.02, 1.5)
+    fixed = refine_pose(far_a, far_b, start, RegisterConfig(refine_depth_keep=0.0))
+    assert not fixed.accepted and "no valid depth" in fixed.reason
+    raised = refine_pose(far_a, far_b, start, RegisterConfig())
+    assert raised.accepted, raised.reason
+    metres, degrees = pose_error(raised.T_a_b, far_truth)
+    assert metres < 0.01 and degrees < 0.2, (metres, degrees)
 
 
 def test_icp_stages_start_from_the_previous_stage(pair: tuple[Frame, Frame, np.ndarray]) -> None:
