@@ -73,6 +73,7 @@ VARIANTS: dict[str, list[str]] = {
         "train.steps=0",
     ],
     "sift": ["register.method=sift-refit", "train.steps=0"],
+    "random-init": ["register.checkpoint=random-init", "train.steps=0"],
 }
 """Recon variant name -> ``--set`` overrides on top of the default configuration."""
 
