@@ -871,23 +871,24 @@ class _GraphBuilder:
             return
         prev = self.window[-1]
         segment = self.segments[-1]
-        pairs: list[tuple[Frame, Frame]] = [(prev, frame)]
         guess = self._constant_velocity(f - prev.index)
-        inits: list[np.ndarray | None] = [guess]
-        if self.config.skip_edges and len(self.window) == 2 and self.segments[-2] == segment:
-            pairs.append((self.window[0], frame))
-            inits.append(None)
-        estimates = self.method.estimate_many(pairs, inits)
-        consecutive, skip = estimates[0], (estimates[1] if len(estimates) > 1 else None)
-        modelled = False
+        first = self.window[0]
+        with_skip = self.config.skip_edges and len(self.window) == 2 and self.segments[-2] == segment
+        skip: EdgeEstimate | None = None
+        if self.tracker is None and with_skip:  # both pairs in one batch of the base method
+            consecutive, skip = self.method.estimate_many([(prev, frame), (first, frame)], [guess, None])
+        else:
+            consecutive = self.method.estimate_many([(prev, frame)], [guess])[0]
         if self.tracker is not None:
             consecutive, modelled = self._track_model(prev, frame, consecutive)
+            if with_skip and not modelled:
+                # Beside a model-tracked edge a frame-to-frame skip edge is a weaker measurement of the same
+                # motion that pulls against it (RedKitchen with model tracking: 3.29 cm with skip edges, 2.91
+                # without), so it is registered only where the model's pose was not used.
+                skip = self.method.estimate_many([(first, frame)], [None])[0]
         self._record(prev.index, f, consecutive, "odometry")
-        if skip is not None and not (modelled and skip.success):
-            # Beside model-tracked edges a frame-to-frame skip edge is a weaker measurement of the same motion
-            # that pulls against them (RedKitchen with model tracking: 3.29 cm with skip edges, 2.91 without);
-            # a failed one is still reported.
-            self._record(self.window[0].index, f, skip, "skip")
+        if skip is not None:
+            self._record(first.index, f, skip, "skip")
         if consecutive.success:
             pose = self.poses[-1] @ consecutive.result.T_a_b
             self.last_motion = (consecutive.result.T_a_b, f - prev.index)
