@@ -381,7 +381,8 @@ class RegisterConfig:
     reconstruct benchmark) without / with it: RedKitchen 1000 frames 3.71 / 2.95 (its ground truth is itself
     KinectFusion's tracking), SUN3D fragment-2 50 frames 0.73 / 0.89, fragment-1 2.20 / 2.33, TUM fr1/desk
     9 frames 0.23 / 0.23, synthetic 120 frames 0.15 / 0.46: it pays where drift builds up over a long
-    sequence, not on short clips, and costs about 60% more register time (RedKitchen 5.4 fps with it)."""
+    sequence, not on short clips, and costs about 30% more register time (RedKitchen 92 s against 72 s;
+    6.95 fps end to end with it)."""
     model_method: str = "point-to-plane"
     """Frame-to-model tracking: the refinement stages (as ``refine_method``) against the model's ray cast.
     ``hybrid`` lost track on RedKitchen (80 cm ATE, tracking every frame): the cast's colour is too blurred."""
