@@ -53,6 +53,7 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="run directory (default: runs/<sequence name>)")
     p.add_argument("--force", default=None, metavar="STAGE", help="rerun from this stage even if cached")
     _add_config_options(p)
+    _add_input_options(p)
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("batch", help="run the pipeline on many sequences on Dask (local cluster by default)")
@@ -203,7 +204,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from recon.config import load_config
     from recon.pipeline import run_pipeline
 
-    config = load_config(args.config, args.overrides)
+    # --intrinsics / --depth-scale are the input section's keys (recorded in config.yaml); a --set of the same
+    # key, given later, wins.
+    inputs = [f"input.{key}={value}" for key, value in _input_options(args).items()]
+    config = load_config(args.config, [*inputs, *args.overrides])
     out = args.out if args.out is not None else Path("runs") / args.sequence.resolve().name
     with _stage_progress() as progress:
         result = run_pipeline(args.sequence, out, config, force=args.force, progress=progress)

@@ -207,3 +207,16 @@ def test_convert_round_trip_keeps_frames_and_depth(capsys, shared_data: Path, tm
     np.testing.assert_array_equal(converted[4].color, original[4].color)
     assert np.abs(converted[4].depth - original[4].depth).max() <= 0.0005 + 1e-6  # mm grid (MCAP) / 0.2 mm (TUM)
     np.testing.assert_allclose(converted.ground_truth.poses, original.ground_truth.poses, atol=1e-9)
+
+
+def test_run_takes_the_intrinsics_its_error_asks_for(capsys, shared_data: Path, tmp_path: Path) -> None:
+    """A folder without intrinsics: ``recon run`` fails naming it and ``--intrinsics``, and with
+    ``--intrinsics icl-nuim`` it reconstructs, recording the preset in config.yaml."""
+    folder = str(shared_data / "icl-livingroom1")
+    quick = ["--set", "input.stop=6", "--set", "train.steps=0", "--set", "loops.enabled=false"]
+    code, _, err = run(capsys, "run", folder, "--out", str(tmp_path / "none"), *quick)
+    assert code == 2 and "icl-livingroom1" in err and "--intrinsics" in err
+    code, out, _ = run(capsys, "run", folder, "--out", str(tmp_path / "run"), "--intrinsics", "icl-nuim", *quick)
+    assert code == 0, out
+    assert (tmp_path / "run" / "mesh.ply").is_file()
+    assert "intrinsics: icl-nuim" in (tmp_path / "run" / "config.yaml").read_text()
