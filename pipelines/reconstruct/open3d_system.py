@@ -172,15 +172,21 @@ def open3d_version(python: Path) -> str:
 
 
 def run_system(
-    python: Path, script: Path, config_path: Path, log: Path, threads: int
+    python: Path, script: Path, config_path: Path, log: Path, threads: int, hide_opencv: Path | None = None
 ) -> tuple[int, float, float, dict[str, float]]:
     """``run_system.py --make --register --refine --integrate`` in the 0.19 environment.
 
     Returns (exit status, wall seconds, peak RSS MiB of that child, per-step seconds parsed from its summary).
     ``threads`` sets ``OMP_NUM_THREADS`` (Open3D's legacy odometry, ICP, RANSAC and integration are OpenMP).
+    ``hide_opencv``: a folder put first on the child's ``PYTHONPATH`` holding a ``cv2`` package whose import
+    fails, so the system runs as it does where OpenCV is not installed.
     """
     cmd = [str(python), "-u", str(script), "--config", str(config_path), *(f"--{s}" for s in STEPS)]
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    if hide_opencv is not None:
+        (hide_opencv / "cv2").mkdir(parents=True, exist_ok=True)
+        (hide_opencv / "cv2" / "__init__.py").write_text('raise ImportError("OpenCV hidden by --without-opencv")\n')
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(hide_opencv), env.get("PYTHONPATH", "")) if p)
     start = time.perf_counter()
     with log.open("w") as handle:
         handle.write(f"OMP_NUM_THREADS={threads} " + " ".join(cmd) + "\n")
@@ -215,8 +221,11 @@ def read_system_trajectory(dataset: Path, timestamps: np.ndarray) -> Trajectory:
     return Trajectory(np.asarray(timestamps, dtype=np.float64), poses)
 
 
-def run(sequence_path: Path, out: Path, python: Path, threads: int, keep_images: bool) -> dict[str, Any]:
-    """Convert, run the system, read back; writes ``out/{trajectory.tum, mesh.ply, report.json}``."""
+def run(
+    sequence_path: Path, out: Path, python: Path, threads: int, keep_images: bool, without_opencv: bool = False
+) -> dict[str, Any]:
+    """Convert, run the system, read back; writes ``out/{trajectory.tum, mesh.ply, report.json}``.
+    ``without_opencv``: as if OpenCV were not installed in the 0.19 environment (``run_system``)."""
     start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     script = find_run_system(python)
@@ -232,7 +241,8 @@ def run(sequence_path: Path, out: Path, python: Path, threads: int, keep_images:
     config_path = out / "config.json"
     atomic_write_text(config_path, json.dumps(config, indent=2) + "\n")
     log = out / "open3d_system.log"
-    code, system_s, peak_mb, steps = run_system(python, script, config_path, log, threads)
+    hide = out / "opencv_hidden" if without_opencv else None
+    code, system_s, peak_mb, steps = run_system(python, script, config_path, log, threads, hide)
     text = log.read_text()
     report: dict[str, Any] = {
         "sequence": str(sequence_path),
@@ -279,8 +289,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--keep-images", action="store_true", help="keep the converted color/ and depth/ PNGs (default: delete)"
     )
+    parser.add_argument(
+        "--without-opencv",
+        action="store_true",
+        help="run the system as where OpenCV is not installed (faster; no ORB + 5-point initialisation)",
+    )
     args = parser.parse_args(argv)
-    report = run(args.sequence.resolve(), args.out.resolve(), args.open3d_python, args.threads, args.keep_images)
+    report = run(
+        args.sequence.resolve(),
+        args.out.resolve(),
+        args.open3d_python,
+        args.threads,
+        args.keep_images,
+        args.without_opencv,
+    )
     print(
         f"open3d {report['open3d_version']} reconstruction system: {report['frames']} frames in "
         f"{report['system_wall_s']:.1f} s ({report['fragments']} fragments), peak {report['system_peak_rss_mb']:.0f} "

@@ -81,7 +81,10 @@ GT_POSES = "gt-poses"
 """recon's TSDF fusion at the ground-truth poses (``gt_poses.py``): the mesh reference of every dataset."""
 OPEN3D_SYSTEM = "open3d-system"
 """Open3D 0.19's reconstruction system (``open3d_system.py``) in its own environment."""
-ALL_VARIANTS = [GT_POSES, *VARIANTS, OPEN3D_SYSTEM]
+OPEN3D_SYSTEM_NO_OPENCV = "open3d-system-no-opencv"
+"""The same where OpenCV is not installed (``open3d_system.py --without-opencv``): no ORB + 5-point
+initialisation of the pairs inside a fragment, much faster."""
+ALL_VARIANTS = [GT_POSES, *VARIANTS, OPEN3D_SYSTEM, OPEN3D_SYSTEM_NO_OPENCV]
 """Every variant, in the order they run (gt-poses first: the others' mesh metrics need its mesh)."""
 
 HERE = Path(__file__).resolve().parent
@@ -327,10 +330,11 @@ def run_one(dataset: str, sequence: Path, variant: str, bench: Bench, references
     if variant == GT_POSES:
         row = RunRow(dataset, variant, [], kind=GT_POSES)
         cmd = [sys.executable, str(HERE / "gt_poses.py"), str(sequence), "--out", str(run_dir)]
-    elif variant == OPEN3D_SYSTEM:
+    elif variant in (OPEN3D_SYSTEM, OPEN3D_SYSTEM_NO_OPENCV):
         row = RunRow(dataset, variant, [f"OMP_NUM_THREADS={bench.open3d_threads}"], kind=OPEN3D_SYSTEM)
         cmd = [sys.executable, str(HERE / "open3d_system.py"), str(sequence), "--out", str(run_dir)]
         cmd += ["--open3d-python", str(bench.open3d_python), "--threads", str(bench.open3d_threads)]
+        cmd += ["--without-opencv"] if variant == OPEN3D_SYSTEM_NO_OPENCV else []
     else:
         row = RunRow(dataset, variant, VARIANTS[variant])
         cmd = [sys.executable, "-m", "recon.cli", "run", str(sequence), "--out", str(run_dir)]
@@ -528,7 +532,7 @@ def main(argv: list[str] | None = None) -> int:
         "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
         "variants": {v: VARIANTS.get(v, []) for v in variants},
-        "open3d_python": str(args.open3d_python) if OPEN3D_SYSTEM in variants else None,
+        "open3d_python": str(args.open3d_python) if {OPEN3D_SYSTEM, OPEN3D_SYSTEM_NO_OPENCV} & set(variants) else None,
         "load_average_start": os.getloadavg(),
         "git_head": _git_head(),
     }

@@ -90,3 +90,18 @@ def test_trajectory_read_back_gets_the_sequence_timestamps(o3s, tmp_path: Path) 
 def test_parse_step_seconds(o3s) -> None:
     text = "- Making fragments    0:01:02.500000\n- Register fragments  0:00:00.005958\n- Integrate frames    1:00:00\n"
     assert o3s.parse_step_seconds(text) == {"make": 62.5, "register": 0.005958, "integrate": 3600.0}
+
+
+def test_without_opencv_hides_cv2_from_the_system_only(o3s, tmp_path: Path) -> None:
+    """``--without-opencv``: the system's child cannot import cv2 (as where OpenCV is not installed), while the
+    same child without it can (recon's environment has OpenCV); stands in for run_system.py."""
+    import sys
+
+    script = tmp_path / "probe.py"
+    script.write_text("try:\n    import cv2\n    print('cv2 imported')\nexcept ImportError as exc:\n    print(exc)\n")
+    config = tmp_path / "config.json"
+    config.write_text("{}")
+    for hide, expected in ((None, "cv2 imported"), (tmp_path / "hidden", "OpenCV hidden by --without-opencv")):
+        log = tmp_path / "system.log"
+        code, *_ = o3s.run_system(Path(sys.executable), script, config, log, 1, hide)
+        assert code == 0 and expected in log.read_text()
