@@ -344,11 +344,11 @@ class RegisterConfig:
     refine_depth_keep: float = 0.5
     """``refine_depth_max`` holds unless less than this fraction of a frame's valid depth lies within it: then the
     odometry's limit for that pair rises to this quantile of the frame's depth (0: never), at most to
-    ``refine_depth_max_far``. A scene mostly beyond the limit leaves
-    too few constraints and the pose slides: SUN3D fragment-1 (median depth 3.4 m, 64% of it beyond 3 m) ATE
-    SE3 / Sim3 2.20 / 1.56 -> 2.08 / 1.24 cm at 0.5 (refine_width 288 / 352 / 384: 2.40 / 2.26 / 2.24 ->
-    2.08 / 2.12 / 2.09 SE3); every other benchmark set (median depth under 3 m) is unchanged. Frame-to-model
-    tracking keeps ``refine_depth_max``: its model is fused to that depth."""
+    ``refine_depth_max_far``. A scene mostly beyond the limit leaves too few constraints and the pose slides:
+    SUN3D fragment-1 (median depth 3.4 m, 64% of it beyond 3 m) ATE SE3 / Sim3 2.20 / 1.56 -> 2.08 / 1.24 cm at
+    0.5 (refine_width 288 / 352 / 384: 2.40 / 2.26 / 2.24 -> 2.08 / 2.12 / 2.09 SE3; keep 0.4 / 0.6 / 0.7: 2.16
+    / 2.34 / 1.98); every other benchmark set (median depth under 3 m) is unchanged. Frame-to-model tracking
+    keeps ``refine_depth_max``: its model is fused to that depth."""
     refine_depth_max_far: float = 4.0
     """The farthest the odometry's depth limit rises to (``refine_depth_keep``), metres."""
     refine_depth_outlier: float = 0.07
