@@ -78,6 +78,14 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-align", action="store_true", help="compare without SE(3) alignment")
     p.add_argument("--delta", type=float, default=1.0, help="RPE step")
     p.add_argument("--delta-unit", choices=("frames", "seconds"), default="frames")
+    p.add_argument(
+        "--sequence",
+        type=Path,
+        default=None,
+        help="the recording: also report which scale of each trajectory's translations its depth agrees with",
+    )
+    p.add_argument("--depth-gap", type=int, default=5, help="--sequence: frames between the pairs compared")
+    _add_input_options(p)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_cmd_eval)
 
@@ -278,11 +286,32 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         "rpe_rot_median_deg": r.rot_median,
         "rpe_pairs": r.count,
     }
+    if args.sequence is not None:
+        result.update(_depth_scales(args, {"gt": gt, "est": est}))
     if args.json:
         _print_json(result)
     else:
         _print_table("ATE / RPE", list(result.items()))
     return 0
+
+
+def _depth_scales(args: argparse.Namespace, trajectories: dict[str, Any]) -> dict[str, float]:
+    """``{name}_depth_scale``: the scale of each trajectory's translations that ``--sequence``'s depth agrees with
+    best (1: the trajectory has the depth's metric scale)."""
+    from recon.evaluate import trajectory_depth_scale
+    from recon.io import open_sequence
+
+    sequence = open_sequence(args.sequence, **_input_options(args))
+    out = {}
+    for name, trajectory in trajectories.items():
+        try:
+            out[f"{name}_depth_scale"] = trajectory_depth_scale(sequence, trajectory, args.depth_gap).scale
+        except ValueError:
+            raise ReconError(
+                f"{args.sequence}: no frame pairs {args.depth_gap} apart have poses in the {name} trajectory "
+                "(timestamps within 0.02 s)"
+            ) from None
+    return out
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

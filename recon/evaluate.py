@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from recon.geometry import backproject, invert_pose, project, transform_points
-from recon.types import Intrinsics, Trajectory
+from recon.types import Intrinsics, Sequence, Trajectory
 
 __all__ = [
     "AteResult",
@@ -28,6 +28,7 @@ __all__ = [
     "ate",
     "chamfer_error_cm",
     "depth_consistent_scale",
+    "trajectory_depth_scale",
     "format_table",
     "pairwise_summary",
     "rotation_error_deg",
@@ -232,6 +233,21 @@ def depth_consistent_scale(
         raise ValueError("depth_consistent_scale: no frame pairs")
     mean = total / count
     return DepthScaleResult(_parabola_minimum(scales, mean), scales, mean, count)
+
+
+def trajectory_depth_scale(
+    sequence: Sequence, trajectory: Trajectory, gap: int = 5, max_pairs: int = 50, max_dt: float = 0.02
+) -> DepthScaleResult:
+    """``depth_consistent_scale`` of ``trajectory`` (e.g. the ground truth, or an estimate) over ``sequence``'s
+    depth: up to ``max_pairs`` evenly spread frame pairs ``gap`` frames apart whose timestamps both have a pose
+    (nearest within ``max_dt`` seconds). Decodes two frames per pair. Raises ValueError when no pair has poses."""
+    frame_index, pose_index = associate(sequence.timestamps, trajectory.timestamps, max_dt)
+    pose_at = dict(zip(frame_index.tolist(), trajectory.poses[pose_index], strict=True))
+    starts = [i for i in sorted(pose_at) if i + gap in pose_at]
+    if starts:
+        starts = [starts[k] for k in np.unique(np.linspace(0, len(starts) - 1, max_pairs).round().astype(int))]
+    pairs = ((sequence[i].depth, sequence[i + gap].depth, invert_pose(pose_at[i]) @ pose_at[i + gap]) for i in starts)
+    return depth_consistent_scale(pairs, sequence.intrinsics)
 
 
 def _depth_disagreement(depth_i: np.ndarray, points_i: np.ndarray, intrinsics: Intrinsics, truncation: float) -> float:

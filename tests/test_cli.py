@@ -220,3 +220,23 @@ def test_run_takes_the_intrinsics_its_error_asks_for(capsys, shared_data: Path, 
     assert code == 0, out
     assert (tmp_path / "run" / "mesh.ply").is_file()
     assert "intrinsics: icl-nuim" in (tmp_path / "run" / "config.yaml").read_text()
+
+
+def test_eval_with_the_sequence_reports_each_trajectorys_depth_scale(capsys, shared_data: Path, tmp_path: Path) -> None:
+    """TUM's ground truth has its depth's scale; an estimate whose translations are 1.25x too long is found to
+    need 1 / 1.25. Pairs farther apart than the recording is long are a one-line error."""
+    from recon.io.trajectory import read_trajectory
+
+    tum = shared_data / "tum-fr1-desk-9"
+    gt = read_trajectory(tum / "groundtruth.txt")
+    poses = gt.poses.copy()
+    poses[:, :3, 3] = poses[0, :3, 3] + 1.25 * (poses[:, :3, 3] - poses[0, :3, 3])
+    write_tum(tmp_path / "long.tum", Trajectory(gt.timestamps, poses))
+    args = ["eval", str(tum / "groundtruth.txt"), str(tmp_path / "long.tum"), "--sequence", str(tum), "--json"]
+    code, out, _ = run(capsys, *args)
+    assert code == 0
+    result = json.loads(out)
+    assert result["gt_depth_scale"] == pytest.approx(1.0, abs=0.03)
+    assert result["est_depth_scale"] == pytest.approx(0.8, abs=0.03)
+    code, _, err = run(capsys, *args, "--depth-gap", "20")
+    assert code == 2 and "no frame pairs 20 apart" in err

@@ -31,8 +31,7 @@ from typing import Any
 import numpy as np
 
 import recon
-from recon.evaluate import ate, depth_consistent_scale, rotation_error_deg, rpe, view_alignment
-from recon.geometry import invert_pose
+from recon.evaluate import ate, rotation_error_deg, rpe, trajectory_depth_scale, view_alignment
 from recon.io import open_sequence
 from recon.io.atomic import atomic_write_text
 from recon.io.mesh import read_mesh
@@ -229,22 +228,16 @@ def _references(sequence: Path, observed: np.ndarray | None) -> dict[str, np.nda
 
 def ground_truth_depth_scale(sequence: Path) -> dict[str, float]:
     """Per frame gap (``DEPTH_SCALE_GAPS``), the scale of the ground truth's translations that the frames' depth
-    agrees with best (``recon.evaluate.depth_consistent_scale`` over up to ``DEPTH_SCALE_PAIRS`` evenly spread
-    pairs): 1 when the ground truth has the depth's metric scale."""
+    agrees with best (``recon.evaluate.trajectory_depth_scale``, up to ``DEPTH_SCALE_PAIRS`` pairs): 1 when the
+    ground truth has the depth's metric scale."""
     seq = open_sequence(sequence)
-    out: dict[str, float] = {}
-    for gap in DEPTH_SCALE_GAPS:
-        if seq.ground_truth is None or len(seq) <= gap:
-            continue
-        starts = np.unique(np.linspace(0, len(seq) - gap - 1, DEPTH_SCALE_PAIRS).round().astype(int))
-        frames = ((seq[int(i)], seq[int(i) + gap]) for i in starts)
-        pairs = (
-            (a.depth, b.depth, invert_pose(a.T_world_cam) @ b.T_world_cam)
-            for a, b in frames
-            if a.T_world_cam is not None and b.T_world_cam is not None
-        )
-        out[str(gap)] = depth_consistent_scale(pairs, seq.intrinsics).scale
-    return out
+    if seq.ground_truth is None:
+        return {}
+    return {
+        str(gap): trajectory_depth_scale(seq, seq.ground_truth, gap, DEPTH_SCALE_PAIRS).scale
+        for gap in DEPTH_SCALE_GAPS
+        if len(seq) > gap
+    }
 
 
 def _trajectory_metrics(row: RunRow, sequence: Path, run_dir: Path) -> dict[str, np.ndarray]:
