@@ -236,18 +236,24 @@ def depth_consistent_scale(
 
 
 def trajectory_depth_scale(
-    sequence: Sequence, trajectory: Trajectory, gap: int = 5, max_pairs: int = 50, max_dt: float = 0.02
+    sequence: Sequence,
+    trajectory: Trajectory,
+    gap: int = 5,
+    max_pairs: int = 50,
+    max_dt: float = 0.02,
+    stride: int = 4,
 ) -> DepthScaleResult:
     """``depth_consistent_scale`` of ``trajectory`` (e.g. the ground truth, or an estimate) over ``sequence``'s
     depth: up to ``max_pairs`` evenly spread frame pairs ``gap`` frames apart whose timestamps both have a pose
-    (nearest within ``max_dt`` seconds). Decodes two frames per pair. Raises ValueError when no pair has poses."""
+    (nearest within ``max_dt`` seconds), every ``stride``-th pixel. Decodes two frames per pair. Raises
+    ValueError when no pair has poses."""
     frame_index, pose_index = associate(sequence.timestamps, trajectory.timestamps, max_dt)
     pose_at = dict(zip(frame_index.tolist(), trajectory.poses[pose_index], strict=True))
     starts = [i for i in sorted(pose_at) if i + gap in pose_at]
     if starts:
         starts = [starts[k] for k in np.unique(np.linspace(0, len(starts) - 1, max_pairs).round().astype(int))]
     pairs = ((sequence[i].depth, sequence[i + gap].depth, invert_pose(pose_at[i]) @ pose_at[i + gap]) for i in starts)
-    return depth_consistent_scale(pairs, sequence.intrinsics)
+    return depth_consistent_scale(pairs, sequence.intrinsics, stride=stride)
 
 
 def _depth_disagreement(depth_i: np.ndarray, points_i: np.ndarray, intrinsics: Intrinsics, truncation: float) -> float:

@@ -12,6 +12,8 @@ are converted to g2o's / GTSAM's convention (perturbation on the right of the me
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,15 +22,15 @@ from typing import Any
 import numpy as np
 
 from recon.config import ExportConfig
-from recon.evaluate import AteResult, ate, rpe
+from recon.evaluate import AteResult, ate, rpe, trajectory_depth_scale
 from recon.io.atomic import atomic_write_text
 from recon.io.mesh import write_mesh
 from recon.io.report import write_json, write_report_html, write_trajectory_plot
 from recon.io.trajectory import Edge, PoseGraph, write_g2o, write_kitti, write_log, write_tum
 from recon.posegraph import information_left_to_right
-from recon.types import Mesh, Trajectory
+from recon.types import Mesh, Sequence, Trajectory
 
-__all__ = ["Evaluation", "evaluate_trajectory", "export_run", "write_report"]
+__all__ = ["Evaluation", "depth_check", "evaluate_trajectory", "export_run", "write_report"]
 
 logger = logging.getLogger(__name__)
 
@@ -66,6 +68,24 @@ def evaluate_trajectory(ground_truth: Trajectory | None, estimate: Trajectory, r
     except ValueError as exc:  # fewer matched poses than the step
         logger.info("no RPE: %s", exc)
     return Evaluation(a, metrics)
+
+
+def depth_check(sequence: Sequence, estimate: Trajectory, gap: int = 5, pairs: int = 20) -> dict[str, Any]:
+    """Which scale of the estimate's translations (and of the ground truth's, where there is one) the sequence's
+    own depth agrees with best (``recon.evaluate.trajectory_depth_scale`` over ``pairs`` frame pairs ``gap``
+    apart, every 8th pixel): about 1 for a trajectory with the depth's metric scale. Needs no ground truth; a
+    scale far from 1 means a trajectory too short (> 1) or too long (< 1) for the depth. Trajectories too short
+    for a pair are left out. Each frame is decoded once for both."""
+    cached = dataclasses.replace(sequence, load=functools.lru_cache(maxsize=2 * pairs)(sequence.load))
+    out: dict[str, Any] = {"gap_frames": gap}
+    for name, trajectory in (("estimate", estimate), ("ground_truth", sequence.ground_truth)):
+        if trajectory is None:
+            continue
+        try:
+            out[f"{name}_scale"] = trajectory_depth_scale(cached, trajectory, gap, pairs, stride=8).scale
+        except ValueError as exc:
+            logger.info("depth check of the %s left out: %s", name, exc)
+    return out
 
 
 def export_run(

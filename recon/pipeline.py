@@ -589,7 +589,7 @@ class _Run:
         return Trajectory(self.sequence.timestamps[frames], optimized.frame_poses[frames]), frames
 
     def _compute_export(self) -> dict[str, Any]:
-        from recon.export import evaluate_trajectory, export_run
+        from recon.export import depth_check, evaluate_trajectory, export_run
 
         mesh, _ = self.get("fuse")
         trajectory, frames = self._main_trajectory()
@@ -615,7 +615,11 @@ class _Run:
             every = self.config.export.mcap_image_every
             path = self.rundir.path / MCAP_NAME
             paths.append(export_sequence_mcap(path, self.sequence, trajectory, frames, mesh_arrays, ids, every))
-        return {"files": [p.name for p in paths], "metrics": evaluation.metrics if evaluation else {}}
+        return {
+            "files": [p.name for p in paths],
+            "metrics": evaluation.metrics if evaluation else {},
+            "depth_check": depth_check(self.sequence, trajectory),
+        }
 
     def _save_export(self, result: dict[str, Any]) -> list[Path]:
         return [self.rundir.path / name for name in result["files"]] + [self.rundir.save_json("export", result)]
@@ -695,6 +699,7 @@ class _Run:
             "summary": summary,
             "timings": timings,
             "metrics": export.get("metrics", {}),
+            "depth_check": export.get("depth_check", {}),
             "loops": loop_rows,
             "failures": self.prepared.failures + register.failures,
             "color_registration": self.prepared.color_registration,

@@ -154,6 +154,10 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     assert report["metrics"]["ate"]["rmse_m"] < 0.02  # a few cm at most; ~1 mm measured
     assert report["metrics"]["rpe"]["pairs"] == 59
     assert result.ate_rmse_m == report["metrics"]["ate"]["rmse_m"]
+    check = report["depth_check"]  # exact rendered depth, an estimate ~1 mm off: both at the depth's scale
+    assert check["gap_frames"] == 5
+    assert check["estimate_scale"] == pytest.approx(1.0, abs=0.03)
+    assert check["ground_truth_scale"] == pytest.approx(1.0, abs=0.03)
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "ATE" in html.upper()
     assert read_json(out / "report.json")["train"] == {"skipped": True, "reason": "train.steps=0"}
@@ -317,6 +321,7 @@ def test_duplicate_timestamps_are_dropped_and_reported(tmp_path: Path) -> None:
     assert result.report["summary"]["frames"] == 29
     assert len(read_tum(tmp_path / "run" / "trajectory.tum")) == 29
     assert result.report["metrics"] == {}  # no ground truth, no ATE
+    assert set(result.report["depth_check"]) == {"gap_frames", "estimate_scale"}  # but the depth check
 
 
 def test_lost_tracking_splits_into_segments_and_reconstructs_the_largest(tmp_path: Path) -> None:

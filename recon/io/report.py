@@ -8,7 +8,8 @@
 
 The report dict is free-form; these keys, when present, get their own section, in this order:
 ``title`` (str), ``summary`` (flat dict: sequence, frames, keyframes, edges, ...), ``timings`` (stage ->
-seconds), ``metrics`` (e.g. ``{"ate": {...}, "rpe": {...}}``), ``loops`` (list of dicts, one per verified
+seconds), ``metrics`` (e.g. ``{"ate": {...}, "rpe": {...}}``), ``depth_check`` (flat dict, e.g.
+``recon.export.depth_check``), ``loops`` (list of dicts, one per verified
 candidate, with ``accepted``: the kept/rejected table, e.g. ``recon.loops.LoopEdge.summary()``) and
 ``failures`` (list of str or dicts). Every other key is rendered generically after them.
 """
@@ -207,6 +208,7 @@ _SECTIONS = (
     ("summary", "Summary"),
     ("timings", "Stage timings (s)"),
     ("metrics", "Accuracy against ground truth"),
+    ("depth_check", "Depth check: the scale of the translations the depth agrees with (1: metric)"),
     ("loops", "Loop closures"),
     ("failures", "Failures"),
 )
