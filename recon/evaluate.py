@@ -11,12 +11,13 @@ translation error in centimetres and a chamfer error in centimetres, and accurac
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from recon.errors import ReconError
 from recon.geometry import backproject, invert_pose, project, transform_points
 from recon.types import Intrinsics, Sequence, Trajectory
 
@@ -245,15 +246,26 @@ def trajectory_depth_scale(
 ) -> DepthScaleResult:
     """``depth_consistent_scale`` of ``trajectory`` (e.g. the ground truth, or an estimate) over ``sequence``'s
     depth: up to ``max_pairs`` evenly spread frame pairs ``gap`` frames apart whose timestamps both have a pose
-    (nearest within ``max_dt`` seconds), every ``stride``-th pixel. Decodes two frames per pair. Raises
-    ValueError when no pair has poses."""
+    (nearest within ``max_dt`` seconds), every ``stride``-th pixel. Decodes two frames per pair; a pair with an
+    unreadable frame is skipped. Raises ValueError when no pair is left."""
     frame_index, pose_index = associate(sequence.timestamps, trajectory.timestamps, max_dt)
     pose_at = dict(zip(frame_index.tolist(), trajectory.poses[pose_index], strict=True))
     starts = [i for i in sorted(pose_at) if i + gap in pose_at]
     if starts:
         starts = [starts[k] for k in np.unique(np.linspace(0, len(starts) - 1, max_pairs).round().astype(int))]
-    pairs = ((sequence[i].depth, sequence[i + gap].depth, invert_pose(pose_at[i]) @ pose_at[i + gap]) for i in starts)
-    return depth_consistent_scale(pairs, sequence.intrinsics, stride=stride)
+    return depth_consistent_scale(_readable_pairs(sequence, pose_at, starts, gap), sequence.intrinsics, stride=stride)
+
+
+def _readable_pairs(
+    sequence: Sequence, pose_at: dict[int, np.ndarray], starts: list[int], gap: int
+) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """(depth_i, depth_j, T_i_j) for each start i and j = i + gap, skipping pairs with an unreadable frame."""
+    for i in starts:
+        try:
+            depth_i, depth_j = sequence[i].depth, sequence[i + gap].depth
+        except ReconError:
+            continue
+        yield depth_i, depth_j, invert_pose(pose_at[i]) @ pose_at[i + gap]
 
 
 def _depth_disagreement(depth_i: np.ndarray, points_i: np.ndarray, intrinsics: Intrinsics, truncation: float) -> float:

@@ -74,8 +74,8 @@ def depth_check(sequence: Sequence, estimate: Trajectory, gap: int = 5, pairs: i
     """Which scale of the estimate's translations (and of the ground truth's, where there is one) the sequence's
     own depth agrees with best (``recon.evaluate.trajectory_depth_scale`` over ``pairs`` frame pairs ``gap``
     apart, every 8th pixel): about 1 for a trajectory with the depth's metric scale. Needs no ground truth; a
-    scale far from 1 means a trajectory too short (> 1) or too long (< 1) for the depth. Trajectories too short
-    for a pair are left out. Each frame is decoded once for both."""
+    scale far from 1 means a trajectory too short (> 1) or too long (< 1) for the depth. A trajectory without a
+    readable pair of frames is left out. Each frame is decoded once for both."""
     cached = dataclasses.replace(sequence, load=functools.lru_cache(maxsize=2 * pairs)(sequence.load))
     out: dict[str, Any] = {"gap_frames": gap}
     for name, trajectory in (("estimate", estimate), ("ground_truth", sequence.ground_truth)):
@@ -83,7 +83,7 @@ def depth_check(sequence: Sequence, estimate: Trajectory, gap: int = 5, pairs: i
             continue
         try:
             out[f"{name}_scale"] = trajectory_depth_scale(cached, trajectory, gap, pairs, stride=8).scale
-        except ValueError as exc:
+        except ValueError as exc:  # no readable pair of frames with poses
             logger.info("depth check of the %s left out: %s", name, exc)
     return out
 

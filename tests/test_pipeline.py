@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from recon.config import Config, load_config
-from recon.errors import ConfigError, ReconError, RunDirError
+from recon.errors import ConfigError, InputError, ReconError, RunDirError
 from recon.graph import suppress_neighbours
 from recon.io.mesh import read_mesh
 from recon.io.report import read_json
@@ -308,6 +308,22 @@ def test_blank_depth_and_a_textureless_keyframe_are_bridged_and_reported(tmp_pat
     assert 23 in read_g2o(tmp_path / "run" / "posegraph.g2o").ids
     assert result.report["summary"]["frames_reconstructed"] == 40 and result.report["summary"]["edges_bridge"] >= 1
     assert result.ate_rmse_m < 0.05
+
+
+def test_unreadable_frames_between_keyframes_leave_the_run_and_its_depth_check(tmp_path: Path) -> None:
+    """Frames 8 and 13 fail to decode (between keyframes): the run reconstructs every frame (their poses
+    interpolated) and the depth check skips the pairs that need them."""
+    sequence, _, _ = memory_sequence(30)
+    load = sequence.load
+
+    def broken(i: int) -> tuple[np.ndarray, np.ndarray]:
+        if i in (8, 13):
+            raise InputError(f"frame-{i:06d}.png", "corrupt PNG")
+        return load(i)
+
+    result = run_pipeline(dataclasses.replace(sequence, load=broken), tmp_path / "run", config(*REPRODUCIBLE))
+    assert result.report["summary"]["frames_reconstructed"] == 30
+    assert result.report["depth_check"]["estimate_scale"] == pytest.approx(1.0, abs=0.05)
 
 
 def test_duplicate_timestamps_are_dropped_and_reported(tmp_path: Path) -> None:
