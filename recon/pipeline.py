@@ -547,8 +547,9 @@ class _Run:
         stats = {"frames": len(chosen), "no_depth": 0}
         empty = np.zeros((self.sequence.intrinsics.height, self.sequence.intrinsics.width, 3), dtype=np.uint8)
 
+        cache = self._frames(capacity=1)
+
         def frames() -> Iterator[Frame | tuple[np.ndarray, np.ndarray]]:
-            cache = self._frames(capacity=1)
             for f in chosen:
                 frame = cache.get(int(f))
                 if valid_depth_pixels(frame) == 0:
@@ -570,6 +571,7 @@ class _Run:
             )
         mesh = canonical_mesh(mesh)
         stats.update(vertices=len(mesh.vertices), triangles=len(mesh.triangles))
+        stats["unreadable"] = {str(f): reason for f, reason in sorted(cache.unreadable.items())}  # fused blank
         return mesh, stats
 
     def _save_fuse(self, result: tuple[Mesh, dict[str, Any]]) -> list[Path]:
@@ -701,7 +703,7 @@ class _Run:
             "metrics": export.get("metrics", {}),
             "depth_check": export.get("depth_check", {}),
             "loops": loop_rows,
-            "failures": self.prepared.failures + register.failures,
+            "failures": self.prepared.failures + register.failures + _fuse_failures(fuse_stats, register.failures),
             "color_registration": self.prepared.color_registration,
             "segments": optimized.segments,
             "edges": _edge_summary(register),
@@ -760,6 +762,17 @@ def canonical_mesh(mesh: Mesh) -> Mesh:
     triangles = np.take_along_axis(triangles, (first[:, None] + np.arange(3)[None]) % 3, axis=1)
     triangles = triangles[np.lexsort(triangles.T[::-1])]
     return Mesh(mesh.vertices[order], triangles, mesh.colors[order])
+
+
+def _fuse_failures(fuse_stats: dict[str, Any], reported: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Report entries for the frames the fuse stage could not decode (fused as blank) that the register stage
+    did not already report."""
+    known = {f["frames"][0] for f in reported if f["kind"] == "unreadable"}
+    return [
+        {"kind": "unreadable", "frames": [int(f), int(f)], "reason": reason, "stage": "fuse"}
+        for f, reason in fuse_stats.get("unreadable", {}).items()
+        if int(f) not in known
+    ]
 
 
 def _edge_summary(register: RegisterResult) -> dict[str, Any]:

@@ -312,7 +312,7 @@ def test_blank_depth_and_a_textureless_keyframe_are_bridged_and_reported(tmp_pat
 
 def test_unreadable_frames_between_keyframes_leave_the_run_and_its_depth_check(tmp_path: Path) -> None:
     """Frames 8 and 13 fail to decode (between keyframes): the run reconstructs every frame (their poses
-    interpolated) and the depth check skips the pairs that need them."""
+    interpolated, fused blank), reports both, and the depth check skips the pairs that need them."""
     sequence, _, _ = memory_sequence(30)
     load = sequence.load
 
@@ -323,6 +323,9 @@ def test_unreadable_frames_between_keyframes_leave_the_run_and_its_depth_check(t
 
     result = run_pipeline(dataclasses.replace(sequence, load=broken), tmp_path / "run", config(*REPRODUCIBLE))
     assert result.report["summary"]["frames_reconstructed"] == 30
+    unreadable = [f for f in result.report["failures"] if f["kind"] == "unreadable"]
+    assert [f["frames"] for f in unreadable] == [[8, 8], [13, 13]]
+    assert all("corrupt PNG" in f["reason"] for f in unreadable)
     assert result.report["depth_check"]["estimate_scale"] == pytest.approx(1.0, abs=0.05)
 
 
