@@ -305,12 +305,13 @@ def _depth_scales(args: argparse.Namespace, trajectories: dict[str, Any]) -> dic
     out = {}
     for name, trajectory in trajectories.items():
         try:
-            out[f"{name}_depth_scale"] = trajectory_depth_scale(sequence, trajectory, args.depth_gap).scale
+            scale = trajectory_depth_scale(sequence, trajectory, args.depth_gap, max_dt=args.max_dt).scale
         except ValueError:
             raise ReconError(
                 f"{args.sequence}: no frame pairs {args.depth_gap} apart have poses in the {name} trajectory "
-                "(timestamps within 0.02 s)"
+                f"(timestamps within {args.max_dt} s)"
             ) from None
+        out[f"{name}_depth_scale"] = scale
     return out
 
 

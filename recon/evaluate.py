@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from recon.errors import ReconError
-from recon.geometry import backproject, invert_pose, project, transform_points
+from recon.geometry import backproject, invert_pose, nearest_pixels, transform_points
 from recon.types import Intrinsics, Sequence, Trajectory
 
 __all__ = [
@@ -270,15 +270,12 @@ def _readable_pairs(
 
 def _depth_disagreement(depth_i: np.ndarray, points_i: np.ndarray, intrinsics: Intrinsics, truncation: float) -> float:
     """Mean of min(|z - depth_i|, truncation) over the (M, 3) camera-i points that land on valid depth."""
-    uv, z = project(points_i, intrinsics)
-    h, w = depth_i.shape
-    col, row = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-    inside = (z > 1e-6) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    d = depth_i[row[inside].astype(np.int64), col[inside].astype(np.int64)]
+    row, col, inside = nearest_pixels(points_i, intrinsics, *depth_i.shape)
+    d = depth_i[row, col]
     on_depth = d > 0
     if not np.any(on_depth):
         return truncation
-    return float(np.mean(np.minimum(np.abs(z[inside][on_depth] - d[on_depth]), truncation)))
+    return float(np.mean(np.minimum(np.abs(points_i[inside, 2][on_depth] - d[on_depth]), truncation)))
 
 
 def _parabola_minimum(x: np.ndarray, y: np.ndarray) -> float:

@@ -162,3 +162,12 @@ def project(points: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.
     u = intrinsics.fx * points[:, 0] / safe + intrinsics.cx
     v = intrinsics.fy * points[:, 1] / safe + intrinsics.cy
     return np.stack([u, v], axis=1), z
+
+
+def nearest_pixels(points: np.ndarray, intrinsics: Intrinsics, height: int, width: int) -> tuple[np.ndarray, ...]:
+    """Where camera-frame points (N, 3) land in a ``height`` x ``width`` image: (rows (M,), cols (M,) int64 of
+    their nearest pixels, keep (N,) bool: in front of the camera and inside the image; M = keep.sum())."""
+    uv, z = project(points, intrinsics)
+    col, row = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+    keep = (z > 1e-6) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    return row[keep].astype(np.int64), col[keep].astype(np.int64), keep

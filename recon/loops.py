@@ -34,7 +34,14 @@ from scipy.spatial import cKDTree
 
 from recon.config import LoopConfig
 from recon.errors import ConfigError
-from recon.geometry import backproject, invert_pose, project, relative_pose, rotation_angle_deg, transform_points
+from recon.geometry import (
+    backproject,
+    invert_pose,
+    nearest_pixels,
+    relative_pose,
+    rotation_angle_deg,
+    transform_points,
+)
 from recon.pairwise.base import PairwiseMethod, correspondence_information, register_many
 from recon.types import Frame, PairResult, Sequence
 
@@ -351,11 +358,8 @@ def depth_overlap(
     if n_points == 0:
         return OverlapResult(0.0, float("inf"), 0, 0, 0)
     q = transform_points(np.asarray(T_i_j, dtype=np.float64), points_j)
-    uv, z = project(q, frame_i.intrinsics)
-    h, w = frame_i.depth.shape
-    col, row = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-    inside = (z > 1e-6) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
-    col, row = col[inside].astype(np.int64), row[inside].astype(np.int64)
+    z = q[:, 2]
+    row, col, inside = nearest_pixels(q, frame_i.intrinsics, *frame_i.depth.shape)
     d_i = frame_i.depth[row, col].astype(np.float64)
     on_depth = (d_i > 0) & np.isfinite(d_i)
     if not np.any(on_depth):
