@@ -4,7 +4,7 @@ model:
   image_height: 96          # paper: 128 x 128; 96 x 128 keeps the 4:3 aspect and costs 0.75x
   image_width: 128
   encoder_width: 32         # paper's ResNet layer1: 64 (2-4x slower on CPU)
-  autocast_bf16: true
+  precision: auto           # bfloat16 where the CPU computes it natively, float32 elsewhere
   matching_train: coarse_to_fine   # same matching density in training and at test
   matching_test: coarse_to_fine
 train:

@@ -4,7 +4,7 @@ model:
   image_width: 128
   feature_dim: 32
   encoder_width: 64
-  autocast_bf16: false      # the paper trains in float32 (bf16 autocast here is a CPU speed lever)
+  precision: float32        # the paper trains in float32
   num_correspondences: 400
   subsets_train: 10
   subset_size_train: 80

@@ -6,6 +6,8 @@ wrong type is a ``ConfigError`` naming the key.
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,6 +16,8 @@ from omegaconf import MISSING, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from recon.errors import ConfigError
+
+logger = logging.getLogger(__name__)
 
 __all__ = [
     "MISSING",
@@ -78,8 +82,9 @@ class ModelConfig:
     """Channels inside the encoder (the paper's ResNet-18 layer1: 64; 32 is 2x cheaper on CPU)."""
     encoder_shared_blocks: bool = True
     """Reuse the first residual stage as the second (the original code's ``layer2 = resnet.layer1``)."""
-    autocast_bf16: bool = True
-    """Run the encoder under bfloat16 autocast on CPU (features within cosine 0.99998 of float32)."""
+    precision: str = "auto"
+    """The encoder's and the matching shortlist's precision: ``auto`` (bfloat16 where the CPU computes it natively,
+    float32 elsewhere: emulated bf16 is 7-68x slower), ``float32`` or ``bfloat16`` (``recon.model.precision``)."""
     num_correspondences: int = 400
     """k, correspondences kept, half from each direction."""
     ratio_test_train: bool = True
@@ -491,10 +496,20 @@ def _schema() -> Any:
     return OmegaConf.structured(Config)
 
 
+PRECISIONS = ("auto", "float32", "bfloat16")
+"""Values of ``model.precision`` (resolved by ``recon.model.precision.compute_dtype``)."""
+
+RENAMED: dict[str, tuple[str, Callable[[Any], Any]]] = {
+    "model.autocast_bf16": ("model.precision", lambda on: "auto" if on else "float32"),
+}
+"""Keys renamed in this release: old dotted key -> (new key, old value -> new value). Read with a warning."""
+
+
 def load_config(files: list[Path] | tuple[Path, ...] = (), overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """Defaults, then each YAML file in order, then ``section.key=value`` overrides.
 
-    Raises ConfigError (naming the file or key) on unknown keys, bad types or unreadable files.
+    Raises ConfigError (naming the file or key) on unknown keys, bad types or unreadable files. A key of
+    ``RENAMED`` is read as its new key with a one-line deprecation warning.
     """
     merged = _schema()
     for path in files:
@@ -506,20 +521,50 @@ def load_config(files: list[Path] | tuple[Path, ...] = (), overrides: list[str] 
         except Exception as exc:  # yaml parse errors come in several types
             raise ConfigError(f"{path}: not valid YAML ({exc.__class__.__name__})") from None
         try:
-            merged = OmegaConf.merge(merged, loaded)
+            merged = OmegaConf.merge(merged, _upgrade(loaded, str(path)))
         except OmegaConfBaseException as exc:
             raise ConfigError(f"{path}: {_short(exc)}") from None
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"--set {item}: expected section.key=value")
         try:
-            merged = OmegaConf.merge(merged, OmegaConf.from_dotlist([item]))
+            merged = OmegaConf.merge(merged, _upgrade(OmegaConf.from_dotlist([item]), f"--set {item}"))
         except OmegaConfBaseException as exc:
             raise ConfigError(f"--set {item}: {_short(exc)}") from None
     config: Config = OmegaConf.to_object(merged)  # type: ignore[assignment]
     if config.input.color_registration in ("False", "false"):  # YAML 1.1 reads a bare `off` as a boolean
         config.input.color_registration = "off"
+    if config.model.precision not in PRECISIONS:
+        raise ConfigError(f"model.precision={config.model.precision!r}: expected one of {', '.join(PRECISIONS)}")
     return config
+
+
+def _upgrade(loaded: Any, source: str) -> Any:
+    """``loaded`` (a DictConfig) with every renamed key moved to its new name, warning once per key."""
+    if not any(OmegaConf.select(loaded, old, default=None) is not None for old in RENAMED):
+        return loaded
+    tree = OmegaConf.to_container(loaded)
+    for old, (new, convert) in RENAMED.items():
+        *path, key = old.split(".")
+        parent = _subtree(tree, path, create=False)
+        if parent is None or key not in parent:
+            continue
+        logger.warning("%s: %s is deprecated, read as %s (rename it; it will stop working)", source, old, new)
+        value = convert(parent.pop(key))
+        *new_path, new_key = new.split(".")
+        _subtree(tree, new_path, create=True).setdefault(new_key, value)
+    return OmegaConf.create(tree)
+
+
+def _subtree(tree: dict, path: list[str], create: bool) -> dict | None:
+    """The dict at ``path`` in ``tree`` (created where missing when ``create``), else None."""
+    for name in path:
+        if not isinstance(tree.get(name), dict):
+            if not create:
+                return None
+            tree[name] = {}
+        tree = tree[name]
+    return tree
 
 
 def _short(exc: OmegaConfBaseException) -> str:

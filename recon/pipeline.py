@@ -54,6 +54,7 @@ from recon.graph import LoopsResult, OptimizeResult, detect_loops, optimize_segm
 from recon.io import open_sequence
 from recon.io.rundir import RunDir, fingerprint, sha256_file
 from recon.io.trajectory import Edge, PoseGraph
+from recon.model.precision import precision_report
 from recon.register import FrameCache, RefinedRegistration, RegisterResult, register_sequence, valid_depth_pixels
 from recon.types import Frame, Mesh, Sequence, Trajectory
 
@@ -711,6 +712,7 @@ class _Run:
             "invocation": {
                 "stages": {s.name: {"status": s.status, "wall_s": s.wall_seconds} for s in self.records},
                 "peak_memory_mb": _peak_memory_mb(),
+                "machine": precision_report(self.config.model.precision),
             },
         }
         return report

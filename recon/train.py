@@ -30,6 +30,7 @@ from recon.io.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
 from recon.model.inputs import resize_frame, to_batch
 from recon.model.losses import render_losses
+from recon.model.network import stored_model_config
 from recon.types import Sequence
 
 logger = logging.getLogger(__name__)
@@ -306,7 +307,7 @@ def _resume(
 ) -> tuple[int, dict | None]:
     """Load the latest checkpoint into model, optimizer and generator; returns its step and ``init`` record."""
     data = load_checkpoint(path, MODEL_VERSION)
-    if data["model_config"] != asdict(mcfg):
+    if stored_model_config(data) != asdict(mcfg):
         raise CheckpointError(f"{path}: written with another model config; use another --out or resume=False")
     stored_train = {k: v for k, v in data.get("train_config", {}).items() if k != "steps"}
     if stored_train != {k: v for k, v in asdict(tcfg).items() if k != "steps"}:

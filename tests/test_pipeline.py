@@ -147,6 +147,9 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     for key in ("summary", "timings", "metrics", "loops", "failures", "segments", "edges", "train", "invocation"):
         assert key in report, key
     assert report["color_registration"]["applied"] is False  # rendered colour is registered to its depth
+    machine = report["invocation"]["machine"]  # the CPU and the precision chosen for it
+    assert machine["precision"] == "auto" and machine["cpu_model"]
+    assert machine["compute_dtype"] == ("bfloat16" if machine["native_bf16"] else "float32")
     assert set(report["timings"]) == set(STAGES[1:])
     summary = report["summary"]
     assert summary["frames"] == 60 and summary["frames_reconstructed"] == 60 and summary["segments"] == 1

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import resource
 import shutil
 import subprocess
@@ -35,7 +34,9 @@ from typing import Any
 import psutil
 
 from recon.batch import BatchSpec, SequenceSpec, plan_local_cluster, report_metrics, run_batch
+from recon.config import ModelConfig
 from recon.io.report import read_json, write_json
+from recon.model.precision import cpu_summary, precision_report
 from recon.synthetic import SyntheticConfig, write_synthetic
 
 DEFAULT_OVERRIDES = ["train.steps=0"]
@@ -52,6 +53,7 @@ def main() -> int:
         f"{len(sequences)} sequences of {args.frames} frames at {args.width}x{args.height}; --set {' '.join(overrides)}"
     )
     print(f"cores: {len(os.sched_getaffinity(0))}; load average: {os.getloadavg()[0]:.2f}")
+    print(cpu_summary(precision_report(ModelConfig.precision)))
 
     sequential_dir = _fresh(out / "sequential")
     with _peak_memory() as seq_peak, _cpu_seconds() as seq_cpu:
@@ -96,7 +98,7 @@ def main() -> int:
             "engine": plan.describe(),
             "batch_ok": len(summary.ok),
             "same_results": same,
-            "cpu": platform.processor() or platform.machine(),
+            "cpu": precision_report(ModelConfig.precision),
             "load_average_1min": os.getloadavg()[0],
         },
     )

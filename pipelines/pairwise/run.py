@@ -23,9 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import recon
-from recon.config import InputConfig
+from recon.config import InputConfig, ModelConfig
 from recon.errors import ReconError
 from recon.io.atomic import atomic_write_text
+from recon.model.precision import cpu_summary, precision_report
 from recon.pairwise import make_method
 from recon.pairwise.evaluation import PairsEvaluation, evaluate_pairs, format_summary_table
 from recon.pipeline import apply_color_registration
@@ -168,6 +169,7 @@ def markdown(report: dict[str, Any]) -> str:
         f"Pairs {report['gap']} frames apart (stride {report['stride']}); accuracies in %, rotation in deg, "
         "translation and chamfer in cm, median ms per pair, all in one run on "
         f"{report['machine']}. A failed pair counts as wrong in every accuracy.\n\n",
+        f"{cpu_summary(report['cpu'])}\n\n",
     ]
     subset_labels = {label for label, _, _ in subset_rows()}
     for label, dataset in report["datasets"].items():
@@ -194,9 +196,11 @@ def main(argv: list[str] | None = None) -> int:
         "stride": args.stride,
         "max_pairs": args.max_pairs,
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}",
+        "cpu": precision_report(ModelConfig.precision),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
         "datasets": {},
     }
+    print(cpu_summary(report["cpu"]), flush=True)
     try:
         for label, folder, frames in DATASETS:
             if args.dataset.lower() not in label.lower():

@@ -31,12 +31,14 @@ from typing import Any
 import numpy as np
 
 import recon
+from recon.config import ModelConfig
 from recon.evaluate import ate, rotation_error_deg, rpe, trajectory_depth_scale, view_alignment
 from recon.io import open_sequence
 from recon.io.atomic import atomic_write_text
 from recon.io.mesh import read_mesh
 from recon.io.trajectory import read_trajectory
 from recon.meshmetrics import mesh_accuracy_completeness
+from recon.model.precision import cpu_summary, precision_report
 from recon.synthetic import SyntheticConfig, render_sequence, sample_surface, write_synthetic
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -388,6 +390,7 @@ def format_markdown(rows: list[RunRow], meta: dict[str, Any]) -> str:
         "# Reconstruction benchmark",
         "",
         f"recon {meta['recon_version']}, {meta['machine']}, {meta['cpus']} CPUs, started {meta['started']}.",
+        cpu_summary(meta["cpu"]) if "cpu" in meta else "CPU: not recorded",
         "Stage columns are wall seconds; fps = frames / (sum of non-train stage seconds) from report.json",
         f"({GT_POSES}: frames / fuse seconds; {OPEN3D_SYSTEM}: frames / run_system.py wall seconds);",
         "total s is the whole child process (imports included); peak RSS is its ru_maxrss",
@@ -521,6 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     meta = {
         "recon_version": getattr(recon, "__version__", "?"),
         "machine": platform.platform(),
+        "cpu": precision_report(ModelConfig.precision),
         "cpus": os.cpu_count(),
         "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
         "command": " ".join([Path(sys.argv[0]).name, *(argv if argv is not None else sys.argv[1:])]),
@@ -529,6 +533,8 @@ def main(argv: list[str] | None = None) -> int:
         "load_average_start": os.getloadavg(),
         "git_head": _git_head(),
     }
+    print(cpu_summary(meta["cpu"]), flush=True)
+
     rows: list[RunRow] = []
     for dataset in datasets:
         observed = None

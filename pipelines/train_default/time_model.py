@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from recon.config import load_config
+from recon.model.precision import cpu_summary, precision_report
 from recon.pairwise.learned import LearnedRegistration
 from recon.train import train
 from recon.types import Frame, Intrinsics, Sequence
@@ -54,6 +55,7 @@ def main() -> None:
     args = parser.parse_args()
     config = load_config([args.config], args.overrides)
     torch.set_num_threads(args.threads)
+    print(cpu_summary(precision_report(config.model.precision)))
 
     method = LearnedRegistration.from_random_init(0, config.model)
     frames = [

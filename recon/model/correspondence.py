@@ -7,8 +7,8 @@ for Lowe's ratio r = D1 / D2 and the weight w = 1 - r; the top k / 2 weights of 
 Three ways to find the two nearest neighbours (``mode``):
 
 - ``full``: exact, chunked dense similarity. About 1 s per pair at 96 x 128 on one core.
-- ``coarse_to_fine`` (default): the similarity of s x s-pooled features (bf16) shortlists ``c`` coarse cells
-  per source cell; the exact top-2 is then taken over the full-resolution pixels of those cells.
+- ``coarse_to_fine`` (default): the similarity of s x s-pooled features (``shortlist_dtype``) shortlists
+  ``c`` coarse cells per source cell; the exact top-2 is then taken over the full-resolution pixels of those cells.
   Every full-resolution pixel is still a source, and D1, D2 are exact float32 distances to
   full-resolution features, so the ratio keeps the statistics of full matching (stride-2 matching
   hid the trained model's gain in the feasibility run). It is exact whenever the true two nearest
@@ -59,12 +59,14 @@ def find_correspondences(
     coarse_factor: int = 2,
     coarse_candidates: int = 8,
     generator: torch.Generator | None = None,
+    shortlist_dtype: torch.dtype = torch.float32,
 ) -> Correspondences:
     """Top-k correspondences between views a and b, k / 2 from each direction.
 
     feat_a, feat_b: (B, F, H, W) unit-norm features. valid_a, valid_b: (B, H, W) bool, valid depth.
     ``ratio_test`` False is the paper's ablation: weight by feature similarity, w = 1 - D1 = cos.
-    ``generator`` draws the subgrid offset of ``random_grid``.
+    ``generator`` draws the subgrid offset of ``random_grid``. ``shortlist_dtype``: the coarse similarity's
+    precision (bfloat16 is precise enough for a shortlist, and faster where the CPU has it natively).
     """
     if mode not in MODES:
         raise ValueError(f"unknown matching mode {mode!r} (one of {', '.join(MODES)})")
@@ -75,7 +77,7 @@ def find_correspondences(
     with torch.no_grad():
         if mode == "coarse_to_fine":
             src_ab, nn_ab, src_ba, nn_ba = _coarse_to_fine(
-                feat_a, valid_a, feat_b, valid_b, coarse_factor, coarse_candidates
+                feat_a, valid_a, feat_b, valid_b, coarse_factor, coarse_candidates, shortlist_dtype
             )
         else:
             if mode == "random_grid":
@@ -194,7 +196,13 @@ def _cell_pixels(H: int, W: int, s: int, device: torch.device) -> torch.Tensor:
 
 
 def _coarse_to_fine(
-    feat_a: torch.Tensor, valid_a: torch.Tensor, feat_b: torch.Tensor, valid_b: torch.Tensor, s: int, c: int
+    feat_a: torch.Tensor,
+    valid_a: torch.Tensor,
+    feat_b: torch.Tensor,
+    valid_b: torch.Tensor,
+    s: int,
+    c: int,
+    dtype: torch.dtype = torch.float32,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Two nearest neighbours of every pixel, both directions, via a shortlist of coarse cells.
 
@@ -207,11 +215,11 @@ def _coarse_to_fine(
     ca, cva = _pool(feat_a, valid_a, s)
     cb, cvb = _pool(feat_b, valid_b, s)
     c = min(c, ca.shape[1])
-    # bf16 is precise enough for a shortlist (the exact float32 top-2 follows). Two matmuls rather than
-    # one shared matrix: transposing the (Nc, Nc) matrix for column-wise top-c costs 4x a matmul on CPU.
-    sim = torch.bmm(_extend(ca, None).bfloat16(), _extend(cb, cvb).bfloat16().transpose(1, 2))
+    # The shortlist may be in bf16 (the exact float32 top-2 follows). Two matmuls rather than one shared
+    # matrix: transposing the (Nc, Nc) matrix for column-wise top-c costs 4x a matmul on CPU.
+    sim = torch.bmm(_extend(ca, None).to(dtype), _extend(cb, cvb).to(dtype).transpose(1, 2))
     top_ab = sim.topk(c, dim=2).indices  # (B, Nc, c) cells of b
-    sim = torch.bmm(_extend(cb, None).bfloat16(), _extend(ca, cva).bfloat16().transpose(1, 2))
+    sim = torch.bmm(_extend(cb, None).to(dtype), _extend(ca, cva).to(dtype).transpose(1, 2))
     top_ba = sim.topk(c, dim=2).indices  # (B, Nc, c) cells of a
     cells = _cell_pixels(H, W, s, feat_a.device)  # (Nc, s*s)
     src = cells.flatten().expand(B, -1)  # block order of the sources

@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from recon.model.precision import compute_dtype
+
 # ImageNet statistics: the original encoder is a torchvision ResNet stage and normalises this way.
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
@@ -36,17 +38,18 @@ class Encoder(nn.Module):
 
     ``shared_blocks`` reuses the first two-block stage as the second (the original code sets
     ``layer2 = resnet.layer1``, sharing weights); otherwise the second stage has its own weights.
-    ``autocast_bf16`` runs the convolutions in bfloat16 on CPU: 2-3x faster here with features
-    within cosine 0.99998 of float32 (measured in the feasibility run).
+    ``precision`` (``recon.model.precision``): ``bfloat16`` runs the convolutions under bf16 autocast on CPU
+    (features within cosine 0.99998 of float32; faster only where the CPU has native bf16), ``auto`` does so
+    only on such a CPU.
     """
 
-    def __init__(self, feature_dim: int = 32, width: int = 32, shared_blocks: bool = True, autocast_bf16: bool = True):
+    def __init__(self, feature_dim: int = 32, width: int = 32, shared_blocks: bool = True, precision: str = "auto"):
         super().__init__()
         self.stem = nn.Sequential(nn.Conv2d(3, width, 3, padding=1, bias=False), nn.BatchNorm2d(width), nn.ReLU())
         self.stage1 = nn.Sequential(BasicBlock(width), BasicBlock(width))
         self.stage2 = self.stage1 if shared_blocks else nn.Sequential(BasicBlock(width), BasicBlock(width))
         self.head = nn.Conv2d(width, feature_dim, 1)
-        self.autocast_bf16 = autocast_bf16
+        self.precision = precision
         self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
         # channels_last: oneDNN's fastest convolution layout on CPU (about 1.3x here).
@@ -54,7 +57,7 @@ class Encoder(nn.Module):
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         x = ((rgb - self.mean) / self.std).contiguous(memory_format=torch.channels_last)
-        use_bf16 = self.autocast_bf16 and x.device.type == "cpu"
+        use_bf16 = x.device.type == "cpu" and compute_dtype(self.precision, x.device) == torch.bfloat16
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
             x = self.stage2(self.stage1(self.stem(x)))
             x = self.head(x)

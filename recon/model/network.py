@@ -17,6 +17,7 @@ from recon.config import ModelConfig
 from recon.errors import CheckpointError
 from recon.model.correspondence import Correspondences, find_correspondences
 from recon.model.encoder import Encoder
+from recon.model.precision import compute_dtype
 from recon.model.procrustes import randomized_procrustes, refit_inliers, weighted_residual
 
 logger = logging.getLogger(__name__)
@@ -73,7 +74,7 @@ class RegistrationModel(nn.Module):
         super().__init__()
         self.config = config if config is not None else ModelConfig()
         c = self.config
-        self.encoder = Encoder(c.feature_dim, c.encoder_width, c.encoder_shared_blocks, c.autocast_bf16)
+        self.encoder = Encoder(c.feature_dim, c.encoder_width, c.encoder_shared_blocks, c.precision)
 
     def architecture(self) -> dict[str, object]:
         """The config fields a checkpoint must match."""
@@ -112,6 +113,7 @@ class RegistrationModel(nn.Module):
             coarse_factor=c.coarse_factor,
             coarse_candidates=c.coarse_candidates,
             generator=generator,
+            shortlist_dtype=compute_dtype(c.precision, feats.device),
         )
         pa = torch.gather(xyz_a, 1, corr.idx_a.unsqueeze(-1).expand(-1, -1, 3))
         pb = torch.gather(xyz_b, 1, corr.idx_b.unsqueeze(-1).expand(-1, -1, 3))
@@ -132,6 +134,19 @@ class RegistrationModel(nn.Module):
         return RegistrationOutput(T_a_b, corr, pa, pb, xyz_a, xyz_b, valid_a, valid_b, residual)
 
 
+def stored_model_config(data: dict) -> dict[str, object]:
+    """A loaded checkpoint's model config in this version's fields.
+
+    Checkpoints before ``precision`` carry ``autocast_bf16``: the training machine's speed habit, not part
+    of the model, so it is dropped and the stored config takes today's default (``auto``).
+    """
+    stored = dict(data.get("model_config") or {})
+    if "autocast_bf16" in stored:
+        del stored["autocast_bf16"]
+        stored.setdefault("precision", ModelConfig.precision)
+    return stored
+
+
 def model_from_checkpoint(data: dict, overrides: dict[str, object] | None = None) -> RegistrationModel:
     """Rebuild a model from a loaded checkpoint dict (see ``recon.io.checkpoint``).
 
@@ -139,7 +154,7 @@ def model_from_checkpoint(data: dict, overrides: dict[str, object] | None = None
     non-architecture fields (matching, subsets, thresholds). CheckpointError when the stored config
     or weights do not fit this version's network.
     """
-    stored = dict(data.get("model_config") or {})
+    stored = stored_model_config(data)
     known = set(ModelConfig.__dataclass_fields__)
     unknown = sorted(set(stored) - known)
     if unknown:
