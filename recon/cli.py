@@ -266,7 +266,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from recon.evaluate import ate, rpe
-    from recon.io.trajectory import read_trajectory
+    from recon.io.formats.trajectory import read_trajectory
 
     gt, est = read_trajectory(args.gt), read_trajectory(args.est)
     try:
@@ -354,10 +354,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_pairs(args: argparse.Namespace) -> int:
     from recon.config import InputConfig
     from recon.io import open_sequence
-    from recon.io.report import write_json
+    from recon.io.formats.json import write_json
     from recon.pairwise import make_method
     from recon.pairwise.evaluation import evaluate_pairs, format_summary_table
-    from recon.pipeline import apply_color_registration
+    from recon.stages.prepare import apply_color_registration
 
     options: dict[str, Any] = dict(_parse_option(item) for item in args.option)
     if args.checkpoint is not None:
@@ -397,7 +397,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_export_mcap(args: argparse.Namespace) -> int:
-    from recon.export_mcap import export_run_mcap
+    from recon.stages.export.mcap import export_run_mcap
 
     if args.every < 1:
         raise ReconError(f"--every {args.every}: must be at least 1")

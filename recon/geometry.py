@@ -171,3 +171,8 @@ def nearest_pixels(points: np.ndarray, intrinsics: Intrinsics, height: int, widt
     col, row = np.rint(uv[:, 0]), np.rint(uv[:, 1])
     keep = (z > 1e-6) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
     return row[keep].astype(np.int64), col[keep].astype(np.int64), keep
+
+
+def scale_motion(T: np.ndarray, s: float) -> np.ndarray:
+    """``T`` (4, 4) scaled to ``s`` times its motion: rotation angle and translation times ``s``."""
+    return make_pose(so3_exp(s * so3_log(T[:3, :3])), s * T[:3, 3])

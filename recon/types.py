@@ -213,6 +213,22 @@ class Mesh(NamedTuple):
     def is_empty(self) -> bool:
         return len(self.triangles) == 0
 
+    def canonical(self) -> Mesh:
+        """The same mesh with vertices sorted by (x, y, z) and triangles by their vertex indices.
+
+        Open3D's parallel marching cubes emits vertices in a different order on every run; sorting makes equal
+        geometry give byte-equal files (so reruns can be compared, and cached results diffed).
+        """
+        order = np.lexsort(self.vertices.T[::-1])
+        rank = np.empty(len(order), dtype=np.int64)
+        rank[order] = np.arange(len(order))
+        triangles = rank[self.triangles]
+        # Rotate each triangle so its smallest index comes first (orientation kept), then sort the rows.
+        first = np.argmin(triangles, axis=1)
+        triangles = np.take_along_axis(triangles, (first[:, None] + np.arange(3)[None]) % 3, axis=1)
+        triangles = triangles[np.lexsort(triangles.T[::-1])]
+        return Mesh(self.vertices[order], triangles, self.colors[order])
+
 
 @dataclass
 class PairResult:
@@ -239,3 +255,43 @@ class PairResult:
     def failed(reason: str, seconds: float = 0.0) -> PairResult:
         """A failed registration: identity pose, zero confidence, ``reason`` for the report."""
         return PairResult(T_a_b=np.eye(4), success=False, reason=reason, seconds=seconds)
+
+
+EDGE_KINDS = ("odometry", "skip", "bridge", "loop")
+"""``odometry``: consecutive keyframes k-1, k; ``skip``: keyframes k-2, k; ``bridge``: a constant-velocity stand-in
+for a failed consecutive pair; ``loop``: a loop closure. Odometry and bridge edges are trusted by the pose graph,
+skip and loop edges judged by its robust solver."""
+
+
+@dataclass
+class Edge:
+    """A relative-pose measurement between frames (or pose-graph nodes) i and j, the one edge type of recon.
+
+    T_i_j: (4, 4) float64, maps points of camera j into camera i (``T_world_j = T_world_i @ T_i_j``), metres.
+    information: (6, 6) float64, ordered (rotation, translation), for a perturbation on the left of ``T_i_j``.
+    kind: one of ``EDGE_KINDS``. How it was measured (unmeasured for bridges and edges read from a file):
+    refined (the Open3D refinement was accepted), confidence in [0, 1], overlap (fraction of j's depth agreeing
+    with i's under ``T_i_j``, in [0, 1]) and residual (median depth disagreement, metres).
+    """
+
+    i: int
+    j: int
+    T_i_j: np.ndarray
+    information: np.ndarray = field(default_factory=lambda: np.eye(6))
+    kind: str = "odometry"
+    refined: bool = False
+    confidence: float = 0.0
+    overlap: float = 0.0
+    residual: float = float("nan")
+
+    def __post_init__(self) -> None:
+        self.i, self.j = int(self.i), int(self.j)
+        self.T_i_j = np.asarray(self.T_i_j, dtype=np.float64).reshape(4, 4)
+        self.information = np.asarray(self.information, dtype=np.float64).reshape(6, 6)
+        if self.kind not in EDGE_KINDS:
+            raise ValueError(f"edge ({self.i}, {self.j}): kind {self.kind!r} is not one of {EDGE_KINDS}")
+
+    @property
+    def trusted(self) -> bool:
+        """Whether the pose graph takes the edge as given (odometry, bridge) rather than judging it (skip, loop)."""
+        return self.kind in ("odometry", "bridge")

@@ -10,7 +10,7 @@ import pytest
 
 from recon.cli import main
 from recon.geometry import make_pose, so3_exp
-from recon.io.trajectory import write_tum
+from recon.io.formats.trajectory import write_tum
 from recon.types import Trajectory
 
 
@@ -225,7 +225,7 @@ def test_run_takes_the_intrinsics_its_error_asks_for(capsys, shared_data: Path, 
 def test_eval_with_the_sequence_reports_each_trajectorys_depth_scale(capsys, shared_data: Path, tmp_path: Path) -> None:
     """TUM's ground truth has its depth's scale; an estimate whose translations are 1.25x too long is found to
     need 1 / 1.25. Pairs farther apart than the recording is long are a one-line error."""
-    from recon.io.trajectory import read_trajectory
+    from recon.io.formats.trajectory import read_trajectory
 
     tum = shared_data / "tum-fr1-desk-9"
     gt = read_trajectory(tum / "groundtruth.txt")

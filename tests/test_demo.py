@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from recon.demo import demo_config, run_demo
-from recon.io.mesh import read_mesh
+from recon.io.formats.mesh import read_mesh
 
 
 def test_demo_reconstructs_the_synthetic_room_and_reuses_it(tmp_path: Path) -> None:

@@ -1,7 +1,7 @@
 """``recon run`` end to end on small synthetic sequences: outputs, caching, resumption after SIGKILL, bad input.
 
 Most runs use ``register.method=sift-refit`` (fast, no model weights needed) and ``train.steps=0``. With
-``register.refine=false`` a run is bit-reproducible (trajectories, g2o and mesh files byte-equal); Open3D's
+``register.refine.enabled=false`` a run is bit-reproducible (trajectories, g2o and mesh files byte-equal); Open3D's
 tensor RGB-D odometry is not (its float32 reductions differ by ~1e-7 between identical calls, even on one
 thread), so runs with refinement are compared with tolerances.
 """
@@ -9,7 +9,6 @@ thread), so runs with refinement are compared with tolerances.
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
 import signal
 import subprocess
@@ -22,21 +21,22 @@ import pytest
 
 from recon.config import Config, load_config
 from recon.errors import ConfigError, InputError, ReconError, RunDirError
-from recon.graph import suppress_neighbours
-from recon.io.mesh import read_mesh
-from recon.io.report import read_json
-from recon.io.rundir import RunDir
-from recon.io.trajectory import read_g2o, read_kitti, read_log, read_tum
-from recon.loops import LoopCandidate
-from recon.pipeline import KILL_ENV, STAGES, canonical_mesh, prepare_sequence, run_pipeline
-from recon.register import RegisterResult
+from recon.io.formats.json import read_json
+from recon.io.formats.mesh import read_mesh
+from recon.io.formats.trajectory import read_g2o, read_kitti, read_log, read_tum
+from recon.pipeline import STAGES, run_pipeline
+from recon.rundir import RunDir
+from recon.stages import records
+from recon.stages.loops import suppress_neighbours
+from recon.stages.loops.candidates import LoopCandidate
+from recon.stages.register import RegisterResult
 from recon.synthetic import SyntheticConfig, render_sequence, write_synthetic
 from recon.types import Sequence
 
 FAST = ["train.steps=0", "register.method=sift-refit"]
 """No training, SIFT + RANSAC pairs: runs in seconds without model weights."""
 
-REPRODUCIBLE = [*FAST, "register.refine=false"]
+REPRODUCIBLE = [*FAST, "register.refine.enabled=false"]
 """Without Open3D's (not bit-reproducible) odometry refinement."""
 
 OUTPUTS = [
@@ -95,29 +95,6 @@ def memory_sequence(n: int = 40, seed: int = 0, **kwargs) -> tuple[Sequence, np.
     """An in-memory synthetic sequence (160 x 120) and its mutable colour and depth arrays."""
     rendered = render_sequence(SyntheticConfig(n_frames=n, width=160, height=120, seed=seed, **kwargs))
     return rendered.to_sequence(), rendered.colors, rendered.depths
-
-
-# ------------------------------------------------------------------------------------------------ input
-
-
-def test_unregistered_kinect_colour_is_registered_on_input(shared_data: Path) -> None:
-    kitchen = shared_data / "7scenes-redkitchen"
-    raw = prepare_sequence(kitchen, config("input.color_registration=off"))
-    assert raw.color_registration is None
-    prepared = prepare_sequence(kitchen, config())
-    assert prepared.color_registration["applied"] is True and prepared.color_registration["scale"] < 0.95
-    raw_frame, frame = raw.sequence[0], prepared.sequence[0]
-    assert frame.color.shape == raw_frame.color.shape and not np.array_equal(frame.color, raw_frame.color)
-    np.testing.assert_array_equal(frame.depth, raw_frame.depth)
-
-
-def test_given_colour_registration_and_a_malformed_one(tmp_path: Path) -> None:
-    sequence, colors, _ = memory_sequence(4)
-    given = prepare_sequence(sequence, config("input.color_registration=0.9,6,-4,0"))
-    assert given.color_registration == {"given": True, "scale": 0.9, "shift_x": 6.0, "shift_y": -4.0, "baseline_x": 0.0}
-    assert not np.array_equal(given.sequence[1].color, colors[1])
-    with pytest.raises(ConfigError, match="input.color_registration"):
-        prepare_sequence(sequence, config("input.color_registration=0.9,six"))
 
 
 # ---------------------------------------------------------------------------------------------- outputs
@@ -212,19 +189,34 @@ def test_a_second_run_into_a_run_directory_in_use_is_refused(small_seq: Path, tm
 
 _RUN_SCRIPT = textwrap.dedent(
     """
-    import sys
+    import os, signal, sys
     from recon.config import load_config
     from recon.pipeline import run_pipeline
-    run_pipeline(sys.argv[1], sys.argv[2], load_config(overrides=sys.argv[3:]))
+    from recon.rundir import RunDir
+
+    stage, _, point = sys.argv[3].partition(":")
+    mark_done = RunDir.mark_done
+
+    def mark_done_then_die(self, name, *args, **kwargs):
+        if name == stage and point == "outputs":  # the stage's outputs are written, its state entry is not
+            os.kill(os.getpid(), signal.SIGKILL)
+        mark_done(self, name, *args, **kwargs)
+        if name == stage:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    if stage:
+        RunDir.mark_done = mark_done_then_die
+    run_pipeline(sys.argv[1], sys.argv[2], load_config(overrides=sys.argv[4:]))
     """
 )
+"""The pipeline in a fresh interpreter; ``argv[3]`` = ``STAGE`` kills it right after STAGE's state entry is
+written, ``STAGE:outputs`` after its outputs but before its entry, '' not at all."""
 
 
 def run_killed(sequence: Path, out: Path, overrides: list[str], kill_at: str | None, delay: float | None = None) -> int:
     """Run the pipeline in a subprocess that SIGKILLs itself at ``kill_at`` (or is killed after ``delay`` s)."""
-    env = {**os.environ, KILL_ENV: kill_at or ""}
-    cmd = [sys.executable, "-c", _RUN_SCRIPT, str(sequence), str(out), *overrides]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cmd = [sys.executable, "-c", _RUN_SCRIPT, str(sequence), str(out), kill_at or "", *overrides]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     if delay is not None:
         try:
             proc.wait(timeout=delay)
@@ -262,22 +254,6 @@ def test_sigkill_at_a_random_moment_with_refinement(medium_seq: Path, tmp_path: 
     assert abs(ta - tb) <= 0.005 * ta
 
 
-def test_canonical_mesh_order_is_independent_of_the_input_order() -> None:
-    rng = np.random.default_rng(0)
-    from recon.types import Mesh
-
-    vertices, colors = rng.normal(size=(50, 3)), rng.uniform(size=(50, 3))
-    triangles = rng.integers(0, 50, size=(80, 3))
-    perm, tperm = rng.permutation(50), rng.permutation(80)
-    inverse = np.argsort(perm)
-    shuffled = Mesh(vertices[perm], inverse[triangles][tperm], colors[perm])
-    a, b = canonical_mesh(Mesh(vertices, triangles, colors)), canonical_mesh(shuffled)
-    np.testing.assert_array_equal(a.vertices, b.vertices)
-    np.testing.assert_array_equal(a.triangles, b.triangles)
-    np.testing.assert_array_equal(a.colors, b.colors)
-    np.testing.assert_array_equal(a.vertices[a.triangles].sum(), vertices[triangles].sum())
-
-
 # ------------------------------------------------------------------------------------------- bad input
 
 
@@ -301,7 +277,7 @@ def test_blank_depth_and_a_textureless_keyframe_are_bridged_and_reported(tmp_pat
     sequence, colors, depths = memory_sequence(40)
     depths[18:23] = 0  # no depth: keyframe 20 moves to 23
     colors[30] = 128  # a textureless keyframe: SIFT finds nothing, so its pairs fail
-    every5 = ["register.keyframe_every=5", "register.skip_edges=true"]  # the schedule this scenario is built on
+    every5 = ["register.keyframes.every=5", "register.skip_edges=true"]  # the schedule this scenario is built on
     result = run_pipeline(sequence, tmp_path / "run", config(*REPRODUCIBLE, *every5))
     failures = result.report["failures"]
     kinds = {f["kind"] for f in failures}
@@ -354,7 +330,7 @@ def test_lost_tracking_splits_into_segments_and_reconstructs_the_largest(tmp_pat
     sequence = dataclasses.replace(
         first, timestamps=timestamps, load=lambda i: (colors[i], depths[i]), ground_truth=None, ground_truth_index=None
     )
-    overrides = [*REPRODUCIBLE, "register.lost_after_frames=3", "register.keyframe_every=5"]
+    overrides = [*REPRODUCIBLE, "register.lost_after_frames=3", "register.keyframes.every=5"]
     result = run_pipeline(sequence, tmp_path / "run", config(*overrides))
     report = result.report
     assert report["summary"]["segments"] == 2 and report["summary"]["main_segment"] == 0
@@ -375,7 +351,7 @@ def test_train_stage_adapts_and_reports_before_and_after(small_seq: Path, tmp_pa
         "train.batch_size=1",
         "train.frame_gap=5",
         "train.val_pairs=2",
-        "register.refine=false",
+        "register.refine.enabled=false",
     ]
     result = run_pipeline(small_seq, tmp_path / "run", config(*overrides))
     train = result.report["train"]
@@ -390,9 +366,9 @@ def test_train_stage_adapts_and_reports_before_and_after(small_seq: Path, tmp_pa
 def test_adapted_weights_are_adopted_only_when_they_lower_the_loss(small_seq: Path, tmp_path: Path) -> None:
     base = [
         "register.checkpoint=random-init",
-        "register.keyframe_every=10",
+        "register.keyframes.every=10",
         "loops.enabled=false",
-        "register.refine=false",
+        "register.refine.enabled=false",
     ]
     adapt = ["train.steps=2", "train.batch_size=1", "train.frame_gap=5", "train.val_pairs=2"]
     run_pipeline(small_seq, tmp_path / "untrained", config(*base, "train.steps=0"))
@@ -410,7 +386,7 @@ def test_adapted_weights_are_adopted_only_when_they_lower_the_loss(small_seq: Pa
 
 
 def test_learned_method_runs_end_to_end(small_seq: Path, tmp_path: Path) -> None:
-    overrides = ["train.steps=0", "register.checkpoint=random-init", "register.keyframe_every=10"]
+    overrides = ["train.steps=0", "register.checkpoint=random-init", "register.keyframes.every=10"]
     result = run_pipeline(small_seq, tmp_path / "run", config(*overrides))
     assert result.report["summary"]["method"] == "learned+refine"
     assert result.report["summary"]["edges_bridge"] == 0
@@ -421,15 +397,14 @@ def test_learned_method_runs_end_to_end(small_seq: Path, tmp_path: Path) -> None
 
 
 @pytest.mark.parametrize(
-    "options", [["register.keyframe_policy=motion"], ["register.intermediate=odometry"]], ids=["motion", "odometry"]
+    "options", [["register.keyframes.policy=motion"], ["register.intermediate=odometry"]], ids=["motion", "odometry"]
 )
 def test_keyframes_by_motion_and_odometry_for_the_frames_between(
     small_seq: Path, tmp_path: Path, options: list[str]
 ) -> None:
     result = run_pipeline(small_seq, tmp_path / "run", config(*FAST, *options))
-    register = RegisterResult.from_record(
-        RunDir(tmp_path / "run").load_arrays("register"), RunDir(tmp_path / "run").load_json("register")
-    )
+    run = RunDir(tmp_path / "run")
+    register = records.from_record(RegisterResult, run.load_arrays("register"), run.load_json("register"))
     assert len(register.tracked_frames) > 0  # non-keyframes measured by odometry, not interpolated
     assert set(register.tracked_frames.tolist()).isdisjoint(register.keyframes.tolist())
     assert result.report["summary"]["frames_reconstructed"] == 40
@@ -448,7 +423,7 @@ def test_neighbouring_loop_candidates_are_suppressed() -> None:
 
 def test_a_closed_loop_is_found_verified_kept_and_exported(tmp_path: Path) -> None:
     seq = write_synthetic(tmp_path / "loop", SyntheticConfig(n_frames=48, width=160, height=120, deg_per_frame=7.5))
-    result = run_pipeline(seq, tmp_path / "run", config(*FAST, "register.keyframe_every=1"))
+    result = run_pipeline(seq, tmp_path / "run", config(*FAST, "register.keyframes.every=1"))
     kept = [r for r in result.report["loops"] if r["accepted"]]
     assert kept and all(r["stage"] == "optimize" and r["j"] - r["i"] >= 30 for r in kept)
     assert result.report["summary"]["loops_kept"] == len(kept)
@@ -474,7 +449,7 @@ def test_run_on_an_mcap_gives_the_trajectory_of_the_folder(tmp_path: Path, share
 
     folder = open_sequence(shared_data / "sun3d-studyroom" / "fragment-2-rgbd-frames").select(range(20))
     recording = convert_sequence(folder, tmp_path / "fragment-2.mcap", "mcap")  # millimetre depth: lossless
-    deterministic = config("train.steps=0", "register.refine=false", "fuse.voxel_size=0.04")
+    deterministic = config("train.steps=0", "register.refine.enabled=false", "fuse.voxel_size=0.04")
     from_folder = run_pipeline(folder, tmp_path / "run-folder", deterministic)
     from_mcap = run_pipeline(recording, tmp_path / "run-mcap", deterministic)
     a, b = read_tum(tmp_path / "run-folder" / "trajectory.tum"), read_tum(tmp_path / "run-mcap" / "trajectory.tum")

@@ -35,7 +35,7 @@ import psutil
 
 from recon.batch import BatchSpec, SequenceSpec, plan_local_cluster, report_metrics, run_batch
 from recon.config import ModelConfig
-from recon.io.report import read_json, write_json
+from recon.io.formats.json import read_json, write_json
 from recon.model.precision import cpu_summary, precision_report
 from recon.synthetic import SyntheticConfig, write_synthetic
 

@@ -25,11 +25,11 @@ from typing import Any
 import recon
 from recon.config import InputConfig, ModelConfig
 from recon.errors import ReconError
-from recon.io.atomic import atomic_write_text
+from recon.io.formats.atomic import atomic_write_text
 from recon.model.precision import cpu_summary, precision_report
 from recon.pairwise import make_method
 from recon.pairwise.evaluation import PairsEvaluation, evaluate_pairs, format_summary_table
-from recon.pipeline import apply_color_registration
+from recon.stages.prepare import apply_color_registration
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"

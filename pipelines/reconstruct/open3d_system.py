@@ -43,8 +43,8 @@ import cv2
 import numpy as np
 
 from recon.io import open_sequence
-from recon.io.atomic import atomic_write_text
-from recon.io.trajectory import read_log, write_tum
+from recon.io.formats.atomic import atomic_write_text
+from recon.io.formats.trajectory import read_log, write_tum
 from recon.types import Intrinsics, Sequence, Trajectory
 
 DEFAULT_OPEN3D_PYTHON = Path("/work/o3d19-venv/bin/python")

@@ -4,7 +4,7 @@ Each (dataset, variant) pair is one child process, so its peak memory (``os.wait
 and its timings do not leak into the others: ``python -m recon.cli run SEQ --out DIR --set ...`` for the recon
 variants, ``gt_poses.py`` (recon's fusion at the ground-truth poses: the mesh reference) and ``open3d_system.py``
 (Open3D 0.19's reconstruction system, run from its own environment). Glue only: everything is computed by ``recon``
-(the pipeline, ``recon.fuse``, ``recon.evaluate``, ``recon.meshmetrics``, ``recon.synthetic``) or by Open3D's system;
+(the pipeline, ``recon.stages.fuse``, ``recon.evaluate``, ``recon.evaluate.mesh``, ``recon.synthetic``) or by Open3D's system;
 this script reads their outputs and writes the tables.
 
     python pipelines/reconstruct/run.py --out /work/bench/reconstruct --quick
@@ -32,12 +32,18 @@ import numpy as np
 
 import recon
 from recon.config import ModelConfig
-from recon.evaluate import ate, rotation_error_deg, rpe, trajectory_depth_scale, view_alignment
+from recon.evaluate import (
+    ate,
+    mesh_accuracy_completeness,
+    rotation_error_deg,
+    rpe,
+    trajectory_depth_scale,
+    view_alignment,
+)
 from recon.io import open_sequence
-from recon.io.atomic import atomic_write_text
-from recon.io.mesh import read_mesh
-from recon.io.trajectory import read_trajectory
-from recon.meshmetrics import mesh_accuracy_completeness
+from recon.io.formats.atomic import atomic_write_text
+from recon.io.formats.mesh import read_mesh
+from recon.io.formats.trajectory import read_trajectory
 from recon.model.precision import cpu_summary, precision_report
 from recon.synthetic import SyntheticConfig, render_sequence, sample_surface, write_synthetic
 
@@ -63,13 +69,13 @@ VARIANTS: dict[str, list[str]] = {
     "full": [],
     "no-loops": ["loops.enabled=false"],
     "no-train": ["train.steps=0"],
-    "no-model-tracking": ["register.track_model=false"],
-    "model-tracking-always": ["register.model_min_sequence_frames=0"],
+    "no-model-tracking": ["register.tracking.enabled=false"],
+    "model-tracking-always": ["register.tracking.min_sequence_frames=0"],
     "odometry-chain": [
         "register.method=odometry-hybrid",
-        "register.keyframe_every=1",
+        "register.keyframes.every=1",
         "register.skip_edges=false",
-        "register.refine=false",
+        "register.refine.enabled=false",
         "loops.enabled=false",
         "train.steps=0",
     ],

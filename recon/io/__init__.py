@@ -1,7 +1,16 @@
-"""Every byte read or written. Sequence formats live one per module behind ``SequenceReader``.
+"""Reading and writing recon's files: sequence readers, file formats, the MCAP recordings, ``recon convert``.
 
-``FORMATS`` is the explicit registry; ``open_sequence`` asks each reader ``can_read(path)`` in
-registry order (most specific first) unless the caller names a format.
+- ``readers/``: one module per RGB-D folder layout (tum, frames, scannet, open3d_folder, generic), each
+  exposing ``READER``, plus what they share (options, intrinsics, files, images, the lazy frame loader);
+- ``mcap/``: MCAP recordings: the reader, its index and index cache, message decoding, transforms, and
+  the two MCAP writers (a sequence; a run's results);
+- ``formats/``: files recon reads and writes whole: trajectories and pose graphs, meshes, checkpoints,
+  numeric text tables, and the atomic writes every writer goes through;
+- ``convert.py``: ``recon convert``.
+
+Sequence formats live behind ``SequenceReader``. ``FORMATS`` is the explicit registry;
+``open_sequence`` asks each reader ``can_read(path)`` in registry order (most specific first) unless the
+caller names a format.
 """
 
 from __future__ import annotations
@@ -67,9 +76,10 @@ def open_sequence(path: str | Path, format: str | None = None, **options: Any) -
 
 
 def _register_builtin() -> None:
-    # Imported here so that each reader module can import this package's helpers.
-    # recon.io.mcap imports the mcap packages only when an MCAP is opened.
-    from recon.io import frames, generic, mcap, open3d_folder, scannet, tum
+    # Imported here, after FORMATS exists, because importing any reader module first runs this package.
+    # The MCAP reader imports the mcap packages only when an MCAP is opened.
+    from recon.io.mcap import reader as mcap
+    from recon.io.readers import frames, generic, open3d_folder, scannet, tum
 
     for module in (generic, scannet, tum, frames, open3d_folder, mcap):
         register(module.READER)

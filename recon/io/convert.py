@@ -1,9 +1,9 @@
 """``recon convert SRC DST``: write any readable sequence as a TUM folder or an MCAP recording.
 
-- ``tum``: a TUM RGB-D folder (``recon.io.tum.write_sequence``: colour PNGs, depth PNGs at 5000 units per
+- ``tum``: a TUM RGB-D folder (``recon.io.readers.tum.write_sequence``: colour PNGs, depth PNGs at 5000 units per
   metre, intrinsics.txt, groundtruth.txt when the sequence has poses). Written into a temporary folder
-  beside ``dst`` and renamed into place at the end.
-- ``mcap``: an MCAP of ROS 2 messages (``recon.io.mcap_write``: rgb8 colour, 16UC1 millimetre depth,
+  beside ``dst`` and renamed into place at the end (``recon.io.formats.atomic.atomic_folder``).
+- ``mcap``: an MCAP of ROS 2 messages (``recon.io.mcap.write``: rgb8 colour, 16UC1 millimetre depth,
   CameraInfo, TF poses), written to a temporary file and renamed.
 
 Both stream frame by frame (one decoded frame in memory), so recordings of any length convert.
@@ -11,10 +11,8 @@ Both stream frame by frame (one decoded frame in memory), so recordings of any l
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
-import secrets
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,6 +21,7 @@ from typing import Literal
 import numpy as np
 
 from recon.errors import ConfigError, InputError
+from recon.io.formats.atomic import atomic_folder
 from recon.types import Sequence
 
 logger = logging.getLogger(__name__)
@@ -48,10 +47,10 @@ def convert_sequence(sequence: Sequence, dst: str | os.PathLike, fmt: OutputForm
     _check_destination(sequence, dst, overwrite)
     dst.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "mcap":
-        from recon.io.mcap_write import write_mcap
+        from recon.io.mcap.write import write_mcap
 
         if dst.is_dir():  # an empty folder (or overwrite): the file takes its name
-            _remove(dst)
+            shutil.rmtree(dst)
         return write_mcap(sequence, dst)
     return _write_tum(sequence, dst)
 
@@ -68,11 +67,10 @@ def _check_destination(sequence: Sequence, dst: Path, overwrite: bool) -> None:
 
 def _write_tum(sequence: Sequence, dst: Path) -> Path:
     """TUM folder written under a temporary name beside ``dst``, then renamed to ``dst``."""
-    from recon.io.trajectory import write_tum
-    from recon.io.tum import write_sequence
+    from recon.io.formats.trajectory import write_tum
+    from recon.io.readers.tum import write_sequence
 
-    temp = dst.with_name(f".{dst.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
+    with atomic_folder(dst) as temp:
         full = sequence.ground_truth is not None and len(sequence.ground_truth) == len(sequence)
         frames = _FrameStream(sequence)
         poses = sequence.ground_truth.poses if full else None
@@ -85,30 +83,7 @@ def _write_tum(sequence: Sequence, dst: Path) -> Path:
                 len(sequence.ground_truth),
                 len(sequence),
             )
-        _replace_folder(temp, dst)
-    except BaseException:
-        shutil.rmtree(temp, ignore_errors=True)
-        raise
     return dst
-
-
-def _replace_folder(temp: Path, dst: Path) -> None:
-    """Move the finished ``temp`` folder to ``dst`` (replacing an existing one last)."""
-    if dst.exists() and not (dst.is_dir() and not any(dst.iterdir())):
-        old = dst.with_name(f".{dst.name}.{os.getpid()}.{secrets.token_hex(4)}.old")
-        os.replace(dst, old)
-        os.replace(temp, dst)
-        with contextlib.suppress(OSError):
-            _remove(old)
-        return
-    os.replace(temp, dst)
-
-
-def _remove(path: Path) -> None:
-    if path.is_dir():
-        shutil.rmtree(path)
-    else:
-        path.unlink()
 
 
 class _FrameStream:

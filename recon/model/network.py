@@ -148,7 +148,7 @@ def stored_model_config(data: dict) -> dict[str, object]:
 
 
 def model_from_checkpoint(data: dict, overrides: dict[str, object] | None = None) -> RegistrationModel:
-    """Rebuild a model from a loaded checkpoint dict (see ``recon.io.checkpoint``).
+    """Rebuild a model from a loaded checkpoint dict (see ``recon.io.formats.checkpoint``).
 
     The architecture comes from the checkpoint's model config; ``overrides`` may change only the
     non-architecture fields (matching, subsets, thresholds). CheckpointError when the stored config

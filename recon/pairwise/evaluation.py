@@ -22,6 +22,7 @@ from recon.evaluate import (
     rotation_error_deg,
     translation_error_cm,
 )
+from recon.framecache import FrameCache
 from recon.geometry import backproject, relative_pose
 from recon.pairwise.base import PairwiseMethod, register_many
 from recon.types import Frame, PairResult, Sequence
@@ -118,15 +119,15 @@ def evaluate_pairs(
     each batch. Raises ReconError when the sequence has no ground truth or is shorter than ``gap``.
     """
     pairs = gt_pairs(sequence, gap, stride, max_pairs)
-    frames = _FrameCache(sequence)
+    # Pairs advance in i, so the frames from i to i + gap of a batch are all that is needed at once.
+    frames = FrameCache(sequence, capacity=gap // max(stride, 1) + 2 * max(batch_size, 1) + 2)
     records: list[PairRecord] = []
     for start in range(0, len(pairs), max(batch_size, 1)):
         chunk = pairs[start : start + max(batch_size, 1)]
-        loaded = [(frames.get(i), frames.get(j)) for i, j in chunk]
+        loaded = [(frames.require(i), frames.require(j)) for i, j in chunk]
         results = register_many(method, loaded)
         for (i, j), (frame_a, frame_b), result in zip(chunk, loaded, results, strict=True):
             records.append(_score(i, j, frame_a, frame_b, result))
-        frames.drop_below(pairs[start + len(chunk)][0] if start + len(chunk) < len(pairs) else len(sequence))
         if progress is not None:
             progress(len(records), len(pairs))
     name = getattr(method, "name", type(method).__name__)
@@ -166,23 +167,6 @@ def _score(i: int, j: int, frame_a: Frame, frame_b: Frame, result: PairResult) -
         reason=result.reason,
         ms=1000.0 * float(result.seconds),
     )
-
-
-class _FrameCache:
-    """Loads each frame once while pairs (i, j) advance in i; frames below the next i are dropped."""
-
-    def __init__(self, sequence: Sequence) -> None:
-        self._sequence = sequence
-        self._frames: dict[int, Frame] = {}
-
-    def get(self, index: int) -> Frame:
-        if index not in self._frames:
-            self._frames[index] = self._sequence[index]
-        return self._frames[index]
-
-    def drop_below(self, index: int) -> None:
-        for k in [k for k in self._frames if k < index]:
-            del self._frames[k]
 
 
 # ----------------------------------------------------------------------------------------------- tables

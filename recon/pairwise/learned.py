@@ -21,7 +21,7 @@ import torch
 
 from recon.config import ModelConfig
 from recon.errors import CheckpointError
-from recon.io.checkpoint import load_checkpoint
+from recon.io.formats.checkpoint import load_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel, model_from_checkpoint
 from recon.model.inputs import resize_frame, to_batch
 from recon.model.procrustes import transform

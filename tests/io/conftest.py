@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from recon.geometry import make_pose, so3_exp
-from recon.io.tum import write_sequence
+from recon.io.readers.tum import write_sequence
 from recon.types import Intrinsics
 
 W, H = 32, 24

@@ -10,7 +10,7 @@ import torch
 
 from recon.config import ModelConfig
 from recon.errors import CheckpointError
-from recon.io.checkpoint import load_checkpoint, save_checkpoint
+from recon.io.formats.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
 from recon.model.procrustes import refit_inliers
 from recon.pairwise import learned

@@ -10,7 +10,7 @@ import torch
 
 from recon.config import ModelConfig, load_config
 from recon.errors import CheckpointError, ConfigError
-from recon.io.checkpoint import load_checkpoint
+from recon.io.formats.checkpoint import load_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel, model_from_checkpoint, precision
 from recon.model.encoder import Encoder
 from recon.model.precision import CpuInfo, compute_dtype
@@ -68,7 +68,7 @@ def test_renamed_key_is_read_with_a_warning(caplog: pytest.LogCaptureFixture) ->
     with caplog.at_level(logging.WARNING):
         assert load_config(overrides=["model.autocast_bf16=false"]).model.precision == "float32"
         assert load_config(overrides=["model.autocast_bf16=true"]).model.precision == "auto"
-    assert "model.autocast_bf16 is deprecated" in caplog.text and "model.precision" in caplog.text
+    assert "model.autocast_bf16 -> model.precision" in caplog.text
     with pytest.raises(ConfigError, match="model.precision"):
         load_config(overrides=["model.precision=fp8"])
 

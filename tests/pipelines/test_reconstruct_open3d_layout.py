@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from recon.io import open_sequence
-from recon.io.trajectory import write_log
+from recon.io.formats.trajectory import write_log
 from recon.types import Intrinsics, Sequence, Trajectory
 
 MODULE = Path(__file__).resolve().parents[2] / "pipelines" / "reconstruct" / "open3d_system.py"

@@ -1,0 +1,454 @@
+"""The configuration schema: one dataclass per section, defaults in code, choices as ``Literal`` types.
+
+Each docstring says what a key does; why a default is what it is (the measurements) is in the benchmark READMEs
+(``pipelines/reconstruct/README.md``, "Why the defaults are what they are"). Values are checked once, when the
+configuration is loaded (``recon.config.load``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, get_args
+
+Precision = Literal["auto", "float32", "bfloat16"]
+PRECISIONS: tuple[str, ...] = get_args(Precision)
+"""Values of ``model.precision`` (resolved by ``recon.model.precision.compute_dtype``)."""
+RefineStage = str
+"""One or more of ``REFINE_STAGES`` joined by ``+`` (checked at load time)."""
+
+REFINE_STAGES = ("point-to-plane", "hybrid", "icp", "colored-icp")
+"""Refinement stages: Open3D tensor RGB-D odometry (``point-to-plane``, ``hybrid``) or multi-scale ICP on
+voxel-downsampled clouds (``icp`` point-to-plane, ``colored-icp``)."""
+
+
+@dataclass
+class InputConfig:
+    """How a sequence is read. Empty values mean: take what the recording says."""
+
+    intrinsics: str = ""
+    """``fx,fy,cx,cy`` or a sensor preset name; required where the recording carries none."""
+    depth_scale: float = 0.0
+    """Raw depth units per metre (1000 for mm, 5000 for TUM); 0 = the format's own default."""
+    depth_max: float = 0.0
+    """Depth beyond this many metres is treated as invalid; 0 = keep all."""
+    start: int = 0
+    stop: int = -1
+    """First frame and one past the last frame to use; -1 = to the end."""
+    step: int = 1
+    color_registration: str = "auto"
+    """Colour-to-depth registration (``recon.stages.colorreg``): ``auto`` (fitted on ``color_registration_frames``
+    frames, applied when it lines colour edges up with depth edges clearly better than the recording as stored),
+    ``off``, or ``scale,shift_x,shift_y,baseline_x`` (pixels, metres) to apply those numbers."""
+    color_registration_frames: int = 8
+    """``auto``: frames, spread evenly over the sequence, the registration is fitted on."""
+    color_topic: str = ""
+    """MCAP: the colour image topic; empty = the one colour image topic the recording has."""
+    depth_topic: str = ""
+    """MCAP: the depth image topic; empty = the one depth image topic the recording has."""
+    camera_info_topic: str = ""
+    """MCAP: the camera info / calibration topic; empty = the one beside the colour topic."""
+
+
+@dataclass
+class ModelConfig:
+    """The paper's registration model: architecture, matching, alignment, rendering and loss weights.
+
+    Options ending in ``_train`` / ``_test`` apply during training / inference separately, as the paper
+    ablates them (Sec. 5.3). Architecture fields are stored in every checkpoint; a checkpoint only loads
+    into a model with the same architecture.
+    """
+
+    image_height: int = 96
+    image_width: int = 128
+    """Input size the frames are resized to (the paper: 128 x 128). Must be divisible by ``coarse_factor``."""
+    feature_dim: int = 32
+    """F, features per pixel (the paper: 32)."""
+    encoder_width: int = 32
+    """Channels inside the encoder (the paper's ResNet-18 layer1: 64; 32 is cheaper on CPU)."""
+    encoder_shared_blocks: bool = True
+    """Reuse the first residual stage as the second (the original code's ``layer2 = resnet.layer1``)."""
+    precision: Precision = "auto"
+    """The encoder's and the matching shortlist's precision: ``auto`` (bfloat16 where the CPU computes it natively,
+    float32 elsewhere, where emulated bf16 is far slower), ``float32`` or ``bfloat16`` (``recon.model.precision``)."""
+    num_correspondences: int = 400
+    """k, correspondences kept, half from each direction."""
+    ratio_test_train: bool = True
+    ratio_test_test: bool = True
+    """Weigh by Lowe's ratio (w = 1 - D1 / D2); off: w = 1 - D1 (feature distance only, the ablation)."""
+    matching_train: Literal["full", "coarse_to_fine", "random_grid"] = "coarse_to_fine"
+    matching_test: Literal["full", "coarse_to_fine", "random_grid"] = "coarse_to_fine"
+    """``full`` (exact, every point against every point), ``coarse_to_fine`` (shortlist on a pooled grid, then
+    exact among the shortlisted full-resolution pixels) or ``random_grid`` (exact on a random stride-2 subset)."""
+    coarse_factor: int = 4
+    """Pooling factor of the coarse grid for ``coarse_to_fine``."""
+    coarse_candidates: int = 16
+    """Coarse cells shortlisted per source cell for ``coarse_to_fine``."""
+    randomized_train: bool = True
+    randomized_test: bool = True
+    """Randomized optimisation (t subsets, lowest weighted residual wins); off: one fit on all k."""
+    subsets_train: int = 10
+    subsets_test: int = 100
+    subset_size_train: int = 80
+    subset_size_test: int = 80
+    """Correspondences per subset (the paper trains with 10 x 80 and tests with 100 x 20)."""
+    refit_threshold_train: float = 0.0
+    refit_threshold_test: float = 0.1
+    """After the randomized optimisation, refit on the correspondences within this many metres of the chosen
+    pose, then within half and a quarter of it; 0 = off, the paper (``recon.model.procrustes.refit_inliers``)."""
+    subset_selection: Literal["squared", "distance"] = "distance"
+    """How the best subset fit is chosen: ``squared`` (the paper's Eq. 4: weighted squared residual over
+    all k) or ``distance`` (weighted mean distance; robust to gross outliers, see procrustes.py)."""
+    render_mode: Literal["other", "joint"] = "other"
+    """``other``: render each view from the other view's cloud (the paper); ``joint``: both clouds (ablation)."""
+    render_radius: float = 2.0
+    """Splat radius in pixels."""
+    render_depth_tau: float = 0.05
+    """Soft z-buffer temperature in metres: a point this far behind the nearest one weighs e^-1 as much."""
+    loss_rgb: float = 1.0
+    loss_depth: float = 1.0
+    loss_corr: float = 0.1
+    min_valid_points: int = 400
+    """Inference: a frame with fewer valid-depth pixels at the model's resolution fails the pair."""
+    min_correspondences: int = 20
+    """Inference: fewer correspondences with a positive weight than this fails the pair."""
+    inlier_threshold: float = 0.05
+    """Inference: residual (metres) under which a correspondence counts for the confidence."""
+    seed: int = 0
+    """Seed of the random subsets at inference (so a pair always gets the same answer)."""
+
+
+@dataclass
+class TrainConfig:
+    """Unsupervised training (Sec. 4 of the paper): pairs a fixed frame gap apart, Adam, no pose labels."""
+
+    steps: int = 100
+    """The budget of ``recon run``'s train stage (fine-tuning the shipped model on the sequence itself);
+    ``configs/cpu.yaml`` and ``configs/paper.yaml`` train from scratch."""
+    adopt_min_gain: float = 0.02
+    """``recon run``: the adapted weights replace the starting ones only when they lower the mean test-time loss
+    of the sequence's evaluation pairs (no ground truth) by at least this fraction."""
+    batch_size: int = 2
+    """Pairs per step (the paper: 8, in ``configs/paper.yaml``)."""
+    lr: float = 1e-4
+    beta1: float = 0.9
+    beta2: float = 0.99
+    frame_gap: int = 20
+    gap_jitter: int = 0
+    """Draw each pair's gap uniformly from [frame_gap - gap_jitter, frame_gap + gap_jitter]."""
+    seed: int = 0
+    device: str = "auto"
+    """``auto`` (CUDA when present), ``cpu`` or ``cuda[:N]``."""
+    num_threads: int = 1
+    """CPU threads for torch; 0 = torch's default."""
+    grad_clip: float = 10.0
+    """Clip the gradient norm (0 = off); a near-degenerate SVD occasionally gives huge gradients."""
+    checkpoint_every: int = 250
+    log_every: int = 10
+    val_every: int = 250
+    val_pairs: int = 16
+    """Validation pairs (from sequences with ground truth; monitoring only, never in the loss)."""
+    cache_frames: int = 4000
+    """Resized frames kept in memory (about 90 KB each at 96 x 128)."""
+
+
+@dataclass
+class PoseGraphConfig:
+    """Pose-graph optimisation (``recon.stages.optimize``): a GTSAM Pose3 graph, robust to wrong loop closures."""
+
+    robust: Literal["gnc", "cauchy", "none"] = "gnc"
+    """How loop edges are treated: ``gnc`` (graduated non-convexity, truncated least squares, trusted edges
+    as known inliers), ``cauchy`` (Cauchy kernel on loop edges) or ``none`` (every edge Gaussian)."""
+    include_loops: bool = True
+    """False: leave loop edges out (odometry and bridge edges only)."""
+    inlier_probability: float = 0.99
+    """Inlier threshold as a chi-square probability (6 degrees of freedom): a loop whose squared whitened
+    residual exceeds the quantile is an outlier. Higher keeps more loops."""
+    inlier_weight: float = 0.5
+    """``robust=gnc``: a loop edge is kept when its final GNC weight exceeds this."""
+    cauchy_scale: float = 3.0
+    """Cauchy kernel scale in whitened residual units (``robust=cauchy``)."""
+    prior_sigma: float = 1e-6
+    """Sigma (radians and metres) of the prior holding node 0 at its initial pose."""
+    max_iterations: int = 100
+    """Levenberg-Marquardt iterations per solve."""
+    gnc_max_iterations: int = 100
+    """GNC outer iterations (each one a Levenberg-Marquardt solve)."""
+    relative_error_tol: float = 1e-5
+    """Levenberg-Marquardt stops when the error decreases by less than this fraction."""
+    disconnected: Literal["error", "anchor"] = "error"
+    """Nodes not linked to node 0 by odometry or bridge edges: ``error`` (ValueError) or ``anchor`` (keep each
+    such component at its initial poses with a prior on its first node)."""
+
+
+@dataclass
+class FuseConfig:
+    """TSDF fusion (``recon.stages.fuse``): Open3D ``VoxelBlockGrid`` integration and mesh extraction."""
+
+    voxel_size: float = 0.01
+    """Voxel edge in metres."""
+    block_resolution: int = 8
+    """Voxels per block edge (8 or 16)."""
+    block_count: int = 20000
+    """Blocks allocated up front (``block_resolution^3`` voxels of 20 bytes each); the hash map doubles when full."""
+    trunc_voxel_multiplier: float = 8.0
+    """Truncation band in voxels (8 x 1 cm = 8 cm)."""
+    depth_min: float = 0.1
+    depth_max: float = 3.0
+    """Depth outside [depth_min, depth_max] metres is ignored."""
+    every_kth: int = 1
+    """Integrate every k-th frame only."""
+    weight_threshold: float = 3.0
+    """Mesh only voxels observed at least this many times (fewer frames than this give an empty mesh)."""
+    min_fragment_triangles: int = 100
+    """Drop connected mesh pieces with fewer triangles than this (0 = keep all)."""
+    min_fragment_fraction: float = 0.0
+    """Also drop pieces smaller than this fraction of the largest piece's triangles (0 = off)."""
+    device: str = "CPU:0"
+    """Open3D device (``CPU:0`` or ``CUDA:0``)."""
+
+
+@dataclass
+class LoopConfig:
+    """Loop closures (``recon.stages.loops``): candidates by appearance and by proximity in the current pose
+    estimate, each registered by the register stage's refined method and passed by the one geometric check
+    (``register.check``)."""
+
+    enabled: bool = True
+    min_frame_gap: int = 30
+    """Candidates join keyframes at least this many frames apart, so that neighbours along the trajectory, which
+    odometry already links, are not taken for loops."""
+    appearance_top_k: int = 3
+    """Appearance candidates per keyframe: its k most similar keyframes beyond the gap (0 = off)."""
+    appearance_min_similarity: float = 0.85
+    """Cosine similarity of the global descriptors below which no appearance candidate is made (calibrated for
+    ``recon.stages.loops.descriptors.appearance_descriptor``)."""
+    proximity_radius: float = 0.5
+    """Proximity candidates: camera centres within this many metres in the current estimate (0 = off)."""
+    proximity_max_angle_deg: float = 30.0
+    """... and optical axes within this many degrees of each other."""
+    proximity_rank: Literal["distance", "drift"] = "drift"
+    """Order of the proximity candidates before the cap: ``distance`` (nearest first) or ``drift`` (distance over
+    the square root of the frames between the two: a revisit after a long excursion bounds more drift)."""
+    max_candidates: int = 200
+    """At most this many candidates in all, taken alternately from the best appearance and proximity ones."""
+    min_confidence: float = 0.3
+    """A loop's registration confidence (inlier ratio) must reach this."""
+    max_estimate_translation: float = 0.0
+    """Reject a loop whose pose differs from the current estimate's relative pose by more than this many
+    metres (0 = off: drift is what loops correct, so this only suits a trusted estimate)."""
+    max_estimate_rotation_deg: float = 0.0
+    """The same for rotation, degrees (0 = off)."""
+    batch_size: int = 8
+    """Candidates registered per ``register_many`` call (methods that batch, e.g. ``learned`` on a GPU)."""
+    guess_from_estimate: bool = True
+    """Where the pairwise method's pose of a candidate fails, refine the relative pose of the current (chained)
+    estimate instead (within ``register.refine.guess_max_*``), then check it like any other."""
+
+
+@dataclass
+class KeyframeConfig:
+    """``register.keyframes``: which frames are keyframes."""
+
+    policy: Literal["every_n", "motion"] = "every_n"
+    """``every_n``: every ``every``-th frame; ``motion``: a new keyframe when the motion tracked by RGB-D odometry
+    since the last one exceeds ``translation`` / ``rotation_deg`` or its depth overlap drops below ``min_overlap``."""
+    every: int = 5
+    """``every_n``: frames between keyframes."""
+    translation: float = 0.08
+    """``motion``: metres of camera motion since the last keyframe that start a new one."""
+    rotation_deg: float = 8.0
+    """``motion``: degrees of rotation since the last keyframe that start a new one."""
+    min_overlap: float = 0.6
+    """``motion``: a frame whose depth overlap with the last keyframe falls below this starts a new one."""
+    max_gap: int = 30
+    """``motion``: at most this many frames between keyframes."""
+    min_depth_pixels: int = 1000
+    """A frame with fewer valid depth pixels (at its own resolution) is never a keyframe; a scheduled keyframe
+    moves to the next frame that has enough."""
+
+
+@dataclass
+class IcpConfig:
+    """``register.refine.icp``: the ``icp`` / ``colored-icp`` refinement stages."""
+
+    width: int = 160
+    """The clouds are back-projected from depth subsampled to this width."""
+    voxels: list[float] = field(default_factory=lambda: [0.02])
+    """Voxel sizes in metres of the clouds, coarsest first."""
+    iterations: list[int] = field(default_factory=lambda: [15])
+    """ICP iterations per voxel size (the last repeats for extra sizes)."""
+    distance: float = 1.5
+    """Correspondence distance as a multiple of the voxel size."""
+    lambda_geometric: float = 0.968
+    """``colored-icp``: weight of the geometric term against the photometric one (Open3D's default)."""
+
+
+@dataclass
+class RefineConfig:
+    """``register.refine``: every pairwise pose refined by Open3D (``recon.odometry.refine_pose``)."""
+
+    enabled: bool = True
+    """Refine each pairwise pose, initialised from it."""
+    method: RefineStage = "hybrid"
+    """Refinement stages joined by ``+``, run in order, each from the previous pose: RGB-D odometry
+    ``point-to-plane`` or ``hybrid`` (depth + intensity), ICP ``icp`` or ``colored-icp``."""
+    width: int = 320
+    """Image width for the odometry (narrower images are used as they are); depth subsampled, colour averaged."""
+    iterations: list[int] = field(default_factory=lambda: [10, 10, 10, 5])
+    """Odometry: Gauss-Newton iterations per pyramid level, coarsest first (one entry per level)."""
+    depth_max: float = 3.0
+    """Depth beyond this many metres is ignored by the refinement (a structured-light sensor's depth error grows
+    with the square of the range)."""
+    depth_keep: float = 0.5
+    """Where less than this fraction of a frame's valid depth lies within ``depth_max``, the pair's limit rises to
+    this quantile of the frame's depth (0: never), at most to ``depth_max_far``. Frame-to-model tracking keeps
+    ``depth_max``."""
+    depth_max_far: float = 4.0
+    """The farthest the odometry's depth limit rises to (``depth_keep``), metres."""
+    depth_outlier: float = 0.07
+    """Odometry: a pixel pair whose depths differ by more than this many metres is no correspondence ..."""
+    depth_huber: float = 0.05
+    """... and the depth residual is Huber-weighted beyond this many metres (both Open3D's defaults)."""
+    min_fitness: float = 0.6
+    """Accept a refinement only when its inlier fraction (of frame b's valid depth pixels) reaches this ..."""
+    max_translation: float = 0.05
+    """... and it moves the initial pose by at most this many metres ..."""
+    max_rotation_deg: float = 5.0
+    """... and at most this many degrees."""
+    guess_max_translation: float = 0.3
+    """Where the base method's pose fails, the motion guess (constant velocity; the identity at a segment's start)
+    is refined instead and may move this many metres (the geometric check then judges the result) ..."""
+    guess_max_rotation_deg: float = 20.0
+    """... and this many degrees."""
+    icp: IcpConfig = field(default_factory=IcpConfig)
+
+
+@dataclass
+class TrackingConfig:
+    """``register.tracking``: KinectFusion-style frame-to-model tracking (Newcombe et al. 2011).
+
+    Every frame from one keyframe to the next is tracked by odometry against a ray cast of a TSDF of the frames
+    tracked before it and fused when accepted; the consecutive keyframe edge then takes the two keyframes' model
+    poses. A keyframe that is not tracked keeps its frame-to-frame edge and restarts the model. Needs ``refine``.
+    """
+
+    enabled: bool = True
+    """Track against the model on sequences of at least ``min_sequence_frames``."""
+    min_sequence_frames: int = 300
+    """Frame-to-model tracking runs on sequences of at least this many frames (0: always)."""
+    method: RefineStage = "point-to-plane"
+    """The refinement stages (as ``refine.method``) against the model's ray cast (its colour is too blurred for
+    ``hybrid``)."""
+    depth_outlier: float = 0.02
+    """``refine.depth_outlier`` against the model (the Huber threshold is half of it): a TSDF's silhouettes bulge
+    into the band behind objects."""
+    min_frames: int = 10
+    """A model of fewer frames tracks and grows, but its poses are not used yet."""
+    voxel_size: float = 0.01
+    """The model TSDF's voxel size in metres ..."""
+    trunc_voxel_multiplier: float = 8.0
+    """... its truncation distance in voxels ..."""
+    weight_threshold: float = 2.0
+    """... and the observation weight a voxel needs to be a surface in the ray cast (less while the model holds
+    fewer frames)."""
+
+
+@dataclass
+class CheckConfig:
+    """``register.check``: the one geometric check of every edge, keyframe pairs and loop closures alike
+    (``recon.check``): frame b's depth moved into frame a by the pose must agree with a's depth."""
+
+    min_overlap: float = 0.3
+    """Fraction of frame b's sampled valid depth that lands on agreeing depth in frame a; below it the pair fails."""
+    max_residual: float = 0.05
+    """Median depth disagreement in metres above which the pair fails."""
+    depth_tolerance: float = 0.04
+    """Depth agreement: |difference| <= max(this many metres, ``depth_tolerance_rel`` * depth)."""
+    depth_tolerance_rel: float = 0.03
+    stride: int = 8
+    """Pixel stride of the check and of the information matrix's points (8: 4800 points at 640 x 480)."""
+
+
+@dataclass
+class NoiseConfig:
+    """``register.noise``: the edges' noise model for the pose graph."""
+
+    translation: float = 0.01
+    """Metres: a refined edge's information is the mean point-to-point J^T J of its agreeing depth points divided
+    by this squared (so a well-spread cloud gives this translation sigma)."""
+    translation_unrefined: float = 0.03
+    """The same for an edge whose refinement was off or rejected (the pairwise method alone)."""
+    bridge_translation: float = 0.2
+    """A failed consecutive pair is bridged by constant velocity with this translation sigma, metres ..."""
+    bridge_rotation_deg: float = 10.0
+    """... and this rotation sigma, degrees (weak: any real edge over the gap outweighs it)."""
+
+
+@dataclass
+class RegisterConfig:
+    """The register stage (``recon.stages.register``): keyframes, pairwise edges between them, geometric
+    refinement and check, bridging of failed pairs, and the poses of the frames between keyframes."""
+
+    method: str = "learned"
+    """Pairwise method (a ``recon.pairwise`` name) for keyframe edges and loop closures, e.g. ``sift-refit``."""
+    checkpoint: str = ""
+    """``learned`` only: a ``model.pt`` path; empty = the train stage's adapted model, or the shipped weights
+    when ``train.steps=0``; ``random-init`` = the untrained network (seed ``model.seed``)."""
+    skip_edges: bool = True
+    """Also register keyframes k and k + 2 (judged by the robust solver like loops; rescue a blurred keyframe)."""
+    lost_after_frames: int = 60
+    """A run of more than this many frames without a registered keyframe pair ends a segment: the next usable
+    keyframe starts a new one (the largest segment is reconstructed, the others are reported)."""
+    intermediate: Literal["interpolate", "odometry"] = "interpolate"
+    """Poses of the frames between keyframes that tracking did not place: ``interpolate`` (between the optimised
+    keyframe poses, by timestamp) or ``odometry`` (RGB-D odometry to the previous keyframe; interpolation where
+    it fails)."""
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    check: CheckConfig = field(default_factory=CheckConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+
+
+@dataclass
+class ExportConfig:
+    """The export stage: which extra files to write beside mesh.ply, the trajectories and the report."""
+
+    glb: bool = False
+    """Also write mesh.glb (through trimesh)."""
+    obj: bool = False
+    """Also write mesh.obj (through trimesh)."""
+    plot: bool = True
+    """Write trajectory.png (top view; estimate vs ground truth where present, coloured by error)."""
+    rpe_delta: int = 1
+    """RPE step in frames for report.json."""
+    mcap: bool = False
+    """Also write results.mcap: poses on /tf, trajectories, images, calibration and mesh as Foxglove messages
+    (needs the mcap extra)."""
+    mcap_image_every: int = 5
+    """results.mcap: the colour image (and calibration) of every n-th reconstructed frame."""
+
+
+@dataclass
+class RunConfig:
+    """How ``recon run`` executes (no effect on results)."""
+
+    num_threads: int = 1
+    """torch threads for the learned model (0 = torch's default); Open3D's odometry and fusion use the other core."""
+    frame_cache: int = 32
+    """Decoded full-resolution frames kept in memory per stage (about 2 MB each at 640 x 480)."""
+
+
+@dataclass
+class Config:
+    """The whole configuration; each section belongs to one stage."""
+
+    input: InputConfig = field(default_factory=InputConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    optimize: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    fuse: FuseConfig = field(default_factory=FuseConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    register: RegisterConfig = field(default_factory=RegisterConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+    run: RunConfig = field(default_factory=RunConfig)

@@ -1,0 +1,192 @@
+"""A pairwise method wrapped with Open3D refinement, the geometric check and a calibrated noise model.
+
+``RefinedRegistration`` is what the register and loops stages register pairs with: the base method's pose, refined
+(``recon.odometry.refine_pose``, ``register.refine``) and judged by the one geometric check (``recon.check``,
+``register.check``); where that fails, a caller's motion guess is refined and judged instead. Every edge gets
+``edge_information`` with the ``register.noise`` sigmas, so odometry and loop edges share one noise model.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from recon.check import GeometricCheck, OverlapResult, positive_definite
+from recon.config import RegisterConfig
+from recon.odometry import CloudCache, refine_pose
+from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
+from recon.types import Frame, PairResult
+
+__all__ = ["EdgeEstimate", "RefinedRegistration", "edge_information"]
+
+
+def edge_information(points_i: np.ndarray, points_j: np.ndarray, T_i_j: np.ndarray, sigma: float) -> np.ndarray:
+    """(6, 6) information of ``T_i_j`` (rotation, translation; left perturbation) with translation sigma ``sigma``.
+
+    points_i, points_j: (N, 3) agreeing depth points of the two cameras, metres. The mean point-to-point
+    J^T J over the points (its translation block is the identity; its rotation block grows with the
+    points' spread) divided by ``sigma^2`` (metres): the shape comes from the geometry, the scale from a
+    calibrated per-edge noise, not from the point count (thousands of pixels are not independent
+    measurements of a pose, and counting them as such would make every edge absurdly certain).
+    """
+    n = len(points_i)
+    if n < 3:
+        return np.zeros((6, 6))
+    info, s = correspondence_information(points_i, points_j, T_i_j)
+    mean = info * s**2 / n
+    out = mean / sigma**2
+    return 0.5 * (out + out.T)
+
+
+@dataclass
+class EdgeEstimate:
+    """A registered, refined and checked pair: ``result`` (a ``PairResult``, ``T_a_b``) plus how it came about.
+
+    refined: the odometry refinement was accepted. fallback: the base method failed and the pose came from
+    refining the caller's initial guess. overlap: depth overlap (fraction of b's depth agreeing with a's)
+    under the final pose, in [0, 1]; residual: median depth disagreement, metres (the geometric check's, so a
+    caller such as loop verification never checks twice). base_confidence: the base method's. refine_fitness:
+    the refinement's inlier fraction (NaN when not run).
+    """
+
+    result: PairResult
+    refined: bool = False
+    fallback: bool = False
+    overlap: float = 0.0
+    residual: float = float("nan")
+    base_confidence: float = 0.0
+    refine_fitness: float = float("nan")
+    refine_reason: str = ""
+
+    @property
+    def success(self) -> bool:
+        return self.result.success
+
+
+class RefinedRegistration(PairwiseMethodBase):
+    """A pairwise method wrapped with geometric refinement, a depth-agreement check and calibrated information.
+
+    For each pair: the base method's ``T_a_b``; then, with ``config.refine.enabled``, Open3D refinement from it
+    (``refine_pose``), kept when accepted; then the pose must pass the geometric check (``config.check``). The
+    information matrix is ``edge_information`` of the agreeing points with sigma ``config.noise.translation``
+    (refined) or ``config.noise.translation_unrefined``, so every edge, odometry or loop, has the same noise model.
+    The confidence is the odometry inlier fraction where refined, else the base method's.
+    """
+
+    name = "refined"
+
+    def __init__(self, base: PairwiseMethod, config: RegisterConfig) -> None:
+        self.base = base
+        self.config = config
+        self.check = GeometricCheck(config.check)
+        self.clouds = CloudCache()
+        name = getattr(base, "name", "method")
+        self.name = f"{name}+refine" if config.refine.enabled else name
+
+    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+        return self.estimate_many([(frame_a, frame_b)])[0].result
+
+    def register_many(self, pairs: list[tuple[Frame, Frame]]) -> list[PairResult]:
+        return [e.result for e in self.estimate_many(pairs)]
+
+    def estimate_many(
+        self, pairs: list[tuple[Frame, Frame]], inits: list[np.ndarray | None] | None = None
+    ) -> list[EdgeEstimate]:
+        """One ``EdgeEstimate`` per (frame_a, frame_b); ``inits`` (optional, per pair) are guesses of ``T_a_b``
+        refined when the base method fails (e.g. constant velocity for consecutive keyframes)."""
+        bases = register_many(self.base, pairs) if pairs else []
+        guesses = inits if inits is not None else [None] * len(pairs)
+        return [self._finish(a, b, r, g) for (a, b), r, g in zip(pairs, bases, guesses, strict=True)]
+
+    def _finish(self, frame_a: Frame, frame_b: Frame, base: PairResult, guess: np.ndarray | None) -> EdgeEstimate:
+        """Refine and check the base method's pose; where that fails, refine and check ``guess`` instead.
+
+        The base pose is refined within the tight ``refine.max_*`` bounds (it should already be close). When
+        its refinement is rejected, or its pose fails the geometric check, and a guess is given, the guess is
+        refined within the looser ``refine.guess_max_*`` bounds (a motion guess can be several centimetres
+        off) and, when accepted and it passes the check, used instead (``fallback``).
+        """
+        start = time.perf_counter()
+        cfg = self.config
+        first = self._attempt(frame_a, frame_b, base.T_a_b if base.success else None, False)
+        best, second = first, None
+        if guess is not None and cfg.refine.enabled and not (first.passed and first.refined):
+            second = self._attempt(frame_a, frame_b, guess, True)
+            if second.passed and second.refined:
+                best = second
+        extra = {
+            "base_confidence": float(base.confidence),
+            "refine_fitness": best.fitness,
+            "refine_reason": best.refine_reason,
+        }
+        seconds = base.seconds + time.perf_counter() - start
+        if best.T is None or not best.passed:
+            reason = (base.reason or "registration failed") if best.T is None else best.check_reason
+            if first.refine_reason and best.T is not None:
+                reason += f"; {first.refine_reason}"
+            if second is not None:
+                reason += f"; from the motion guess: {second.refine_reason or second.check_reason}"
+            return EdgeEstimate(
+                PairResult.failed(reason, seconds), overlap=best.overlap, residual=best.residual, **extra
+            )
+        T = best.T
+        ov = best.agreement
+        assert ov is not None
+        sigma = cfg.noise.translation if best.refined else cfg.noise.translation_unrefined
+        info = edge_information(ov.points_i, ov.points_j, T, sigma)
+        if not positive_definite(info, tol=1e-9):
+            return EdgeEstimate(
+                PairResult.failed("degenerate geometry (information not positive definite)", seconds),
+                overlap=ov.overlap,
+                residual=ov.residual,
+                **extra,
+            )
+        confidence = best.fitness if best.refined else float(base.confidence)
+        result = PairResult(
+            T_a_b=T,
+            success=True,
+            confidence=float(np.clip(confidence, 0.0, 1.0)),
+            information=info,
+            seconds=base.seconds + time.perf_counter() - start,
+        )
+        return EdgeEstimate(result, best.refined, best.from_guess, ov.overlap, ov.residual, **extra)
+
+    def _attempt(self, frame_a: Frame, frame_b: Frame, start_pose: np.ndarray | None, from_guess: bool) -> _Attempt:
+        """Refine ``start_pose`` (when refinement is on) and run the geometric check on the result."""
+        cfg = self.config
+        out = _Attempt(from_guess=from_guess)
+        if start_pose is None:
+            return out
+        T = np.asarray(start_pose, dtype=np.float64)
+        if cfg.refine.enabled:
+            refine = cfg.refine
+            bounds = (refine.guess_max_translation, refine.guess_max_rotation_deg) if from_guess else None
+            ref = refine_pose(frame_a, frame_b, T, refine, bounds=bounds, clouds=self.clouds)
+            out.fitness, out.refine_reason = ref.fitness, ref.reason
+            if ref.accepted:
+                T, out.refined = ref.T_a_b, True
+            elif from_guess:
+                return out  # an unrefined guess is no measurement
+        out.T = T
+        ov, out.check_reason = self.check(frame_a, frame_b, T)
+        out.agreement, out.overlap, out.residual = ov, ov.overlap, ov.residual
+        out.passed = not out.check_reason
+        return out
+
+
+@dataclass
+class _Attempt:
+    """One pose hypothesis of ``RefinedRegistration._finish``: its refinement and geometric check."""
+
+    from_guess: bool
+    T: np.ndarray | None = None
+    refined: bool = False
+    fitness: float = float("nan")
+    refine_reason: str = ""
+    passed: bool = False
+    check_reason: str = ""
+    agreement: OverlapResult | None = None
+    overlap: float = 0.0
+    residual: float = float("nan")

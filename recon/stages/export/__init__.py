@@ -1,0 +1,2 @@
+"""The export stage: the run's final files (``files``: mesh, trajectories, pose graph, plot), the results MCAP
+(``mcap``), report.json (``report``) and its HTML page and trajectory plot (``html``)."""

@@ -1,0 +1,192 @@
+"""TSDF fusion of RGB-D frames at known poses into a coloured triangle mesh (Open3D ``VoxelBlockGrid``).
+
+Frames are streamed: only the voxel grid stays in memory. Poses are ``T_world_cam`` (camera-to-world,
+metres). The mesh comes back in the world frame, metres.
+
+The volume itself (and the Open3D conventions it handles) is ``recon.tsdf.TsdfVolume``.
+
+After extraction, connected pieces of the mesh with too few triangles (floating specks from depth noise
+or from outliers seen in a few frames) are removed (``remove_small_fragments``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Iterable
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from recon.config import FuseConfig
+from recon.tsdf import TsdfVolume
+from recon.types import Frame, Intrinsics, Mesh
+
+__all__ = ["ProgressCallback", "fuse_frames", "remove_small_fragments", "triangle_components"]
+
+logger = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[int, int], None]
+"""Called as ``progress(frames_integrated, frames_to_integrate)`` after each integrated frame."""
+
+FrameInput = tuple[np.ndarray, np.ndarray] | Frame
+"""(color (H, W, 3) uint8 RGB, depth (H, W) float32 metres, 0 invalid), or a ``recon.types.Frame``."""
+
+
+# ------------------------------------------------------------------------------------------------ fusion
+
+
+def fuse_frames(
+    frames: Iterable[FrameInput],
+    poses: np.ndarray,
+    intrinsics: Intrinsics,
+    config: FuseConfig | None = None,
+    progress: ProgressCallback | None = None,
+) -> Mesh:
+    """Integrate frames into a TSDF at the given poses and extract the coloured mesh.
+
+    frames: iterable (consumed once, streamed) of (color (H, W, 3) uint8 RGB, depth (H, W) float32 metres,
+    0 invalid) or ``Frame`` objects, one per pose. poses: (N, 4, 4) float64 ``T_world_cam``
+    (camera-to-world), metres. intrinsics: the pinhole camera of the images (distortion is ignored, with a
+    warning). Every ``config.every_kth`` frame is integrated, starting with frame 0.
+
+    Returns the mesh in the world frame (metres) with small fragments removed; an empty ``Mesh`` (and
+    a warning) when nothing was observed often enough (``config.weight_threshold``). Raises ValueError when
+    the frame count differs from the pose count, or a frame's size differs from the intrinsics.
+    """
+    config = config if config is not None else FuseConfig()
+    poses = _check_poses(poses)
+    if intrinsics.distortion and any(intrinsics.distortion):
+        logger.warning("fusing images with lens distortion %s as if undistorted", intrinsics.distortion)
+    volume = TsdfVolume(
+        config.voxel_size,
+        config.trunc_voxel_multiplier,
+        config.depth_min,
+        config.depth_max,
+        config.block_resolution,
+        config.block_count,
+        config.device,
+    )
+    start = time.perf_counter()
+    integrated, skipped = _integrate_stream(volume, frames, poses, intrinsics, config, progress)
+    integrate_seconds = time.perf_counter() - start
+    if skipped:
+        logger.warning(
+            "%d of %d frames had no valid depth in [%.2f, %.2f] m",
+            skipped,
+            integrated + skipped,
+            config.depth_min,
+            config.depth_max,
+        )
+
+    mesh = volume.extract_mesh(config.weight_threshold)
+    n_before = len(mesh.triangles)
+    mesh = remove_small_fragments(mesh, config.min_fragment_triangles, config.min_fragment_fraction)
+    logger.info(
+        "fused %d frames in %.2f s (%.1f ms/frame, %d blocks); mesh %d vertices, %d triangles "
+        "(%d in small fragments removed); %.2f s in all",
+        integrated,
+        integrate_seconds,
+        1000.0 * integrate_seconds / max(integrated, 1),
+        volume.blocks,
+        len(mesh.vertices),
+        len(mesh.triangles),
+        n_before - len(mesh.triangles),
+        time.perf_counter() - start,
+    )
+    if mesh.is_empty:
+        logger.warning(
+            "fusion produced an empty mesh: check the poses, depth units and depth_min/depth_max "
+            "(weight_threshold %.1f needs that many observations per voxel)",
+            config.weight_threshold,
+        )
+    return mesh
+
+
+def _integrate_stream(
+    volume: TsdfVolume,
+    frames: Iterable[FrameInput],
+    poses: np.ndarray,
+    intrinsics: Intrinsics,
+    config: FuseConfig,
+    progress: ProgressCallback | None,
+) -> tuple[int, int]:
+    """Integrate every ``every_kth`` frame; returns (frames integrated, frames skipped for lack of depth)."""
+    total = len(range(0, len(poses), config.every_kth))
+    seen = integrated = skipped = 0
+    for index, frame in enumerate(frames):
+        seen = index + 1
+        if index >= len(poses):
+            raise ValueError(f"more frames than poses ({len(poses)})")
+        if index % config.every_kth:
+            continue
+        color, depth = _frame_arrays(frame, intrinsics, index)
+        if volume.integrate(color, depth, poses[index], intrinsics):
+            integrated += 1
+        else:
+            skipped += 1
+        if progress is not None:
+            progress(integrated + skipped, total)
+    if seen != len(poses):
+        raise ValueError(f"{seen} frames for {len(poses)} poses")
+    return integrated, skipped
+
+
+def _frame_arrays(frame: FrameInput, intrinsics: Intrinsics, index: int) -> tuple[np.ndarray, np.ndarray]:
+    """(color (H, W, 3) uint8, depth (H, W) float32 metres) of a frame, checked against the intrinsics."""
+    color, depth = (frame.color, frame.depth) if isinstance(frame, Frame) else frame
+    size = (intrinsics.height, intrinsics.width)
+    if depth.shape != size or color.shape[:2] != size or color.ndim != 3 or color.shape[2] != 3:
+        raise ValueError(
+            f"frame {index}: colour {color.shape} / depth {depth.shape} do not match the intrinsics "
+            f"({intrinsics.width}x{intrinsics.height})"
+        )
+    return color, depth
+
+
+# ----------------------------------------------------------------------------------------- clean-up
+
+
+def remove_small_fragments(mesh: Mesh, min_triangles: int, min_fraction: float = 0.0) -> Mesh:
+    """Drop connected pieces with fewer than ``min_triangles`` triangles or fewer than ``min_fraction`` of the
+    largest piece's; vertices no triangle uses are dropped too (indices renumbered, colours kept aligned).
+
+    Pieces are connected through shared vertices (marching cubes shares the vertices of adjacent triangles).
+    """
+    if mesh.is_empty or (min_triangles <= 1 and min_fraction <= 0):
+        return mesh
+    labels = triangle_components(mesh.triangles, len(mesh.vertices))
+    sizes = np.bincount(labels)
+    limit = max(min_triangles, min_fraction * sizes.max())
+    keep = sizes[labels] >= limit
+    return _keep_triangles(mesh, keep)
+
+
+def triangle_components(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(F,) int component label of each triangle (F, 3), components joined by shared vertices."""
+    rows = np.concatenate([triangles[:, 0], triangles[:, 1]])
+    cols = np.concatenate([triangles[:, 1], triangles[:, 2]])
+    graph = coo_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n_vertices, n_vertices))
+    _, vertex_labels = connected_components(graph, directed=False)
+    return vertex_labels[triangles[:, 0]]
+
+
+def _keep_triangles(mesh: Mesh, keep: np.ndarray) -> Mesh:
+    triangles = mesh.triangles[keep]
+    used = np.zeros(len(mesh.vertices), dtype=bool)
+    used[triangles.ravel()] = True
+    new_index = np.cumsum(used) - 1
+    return Mesh(mesh.vertices[used], new_index[triangles].astype(np.int64), mesh.colors[used])
+
+
+# ------------------------------------------------------------------------------------------- checking
+
+
+def _check_poses(poses: np.ndarray) -> np.ndarray:
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"poses must be (N, 4, 4) T_world_cam, got shape {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise ValueError("poses contain NaN or infinite values")
+    return poses

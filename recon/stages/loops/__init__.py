@@ -1,0 +1,86 @@
+"""The loops stage: loop-closure candidates per segment, near-duplicates suppressed, each verified.
+
+``detect_loops`` scores candidates (``candidates.score_candidates``: appearance descriptors and proximity in the
+chained estimate) within each segment (segments have unrelated world frames), suppresses near-duplicates
+(``suppress_neighbours``), and verifies at most ``loops.max_candidates`` of them (``verify.verify_candidates``:
+registration by the register stage's refined method and the one geometric check).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from recon.config import CheckConfig, LoopConfig
+from recon.framecache import FrameGetter
+from recon.pairwise.base import PairwiseMethod
+from recon.stages.loops.candidates import LoopCandidate, score_candidates
+from recon.stages.loops.verify import LoopEdge, verify_candidates
+from recon.stages.register import RegisterResult
+
+__all__ = ["LoopEdge", "LoopsResult", "detect_loops", "suppress_neighbours"]
+
+
+@dataclass
+class LoopsResult:
+    """Every verified loop candidate (accepted or not) of every segment, and the number of candidates."""
+
+    edges: list[LoopEdge] = field(default_factory=list)
+    candidates: int = 0
+    seconds: float = 0.0
+
+    @property
+    def accepted(self) -> list[LoopEdge]:
+        return [e for e in self.edges if e.accepted]
+
+
+def detect_loops(
+    frames: FrameGetter,
+    register: RegisterResult,
+    method: PairwiseMethod,
+    config: LoopConfig,
+    check: CheckConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> LoopsResult:
+    """Loop closures within each segment of ``register``, verified with ``method`` (points of j into i) and the
+    geometric check ``check`` (``register.check``; the refined method of the register stage checks its own).
+
+    Candidates come from ``register.descriptors`` and the chained ``register.initial_poses`` (segments have
+    unrelated world frames, so pairs never cross segments). Returns every verified candidate.
+    """
+    start = time.perf_counter()
+    if not config.enabled or len(register.keyframes) < 2:
+        return LoopsResult(seconds=time.perf_counter() - start)
+    uncapped = dataclasses.replace(config, max_candidates=0)
+    candidates: list[LoopCandidate] = []
+    for label in np.unique(register.segment):
+        pos = register.segment_keyframes(int(label))
+        if len(pos) < 2:
+            continue
+        ranked = score_candidates(
+            register.descriptors[pos], register.initial_poses[pos], register.keyframes[pos], uncapped
+        )
+        candidates += suppress_neighbours(ranked, max(config.min_frame_gap // 2, 1))
+    if config.max_candidates > 0:
+        candidates = candidates[: config.max_candidates]
+    edges = verify_candidates(
+        frames, candidates, method, register.initial_poses, config, check, register.keyframes, progress
+    )
+    return LoopsResult(edges, len(candidates), time.perf_counter() - start)
+
+
+def suppress_neighbours(candidates: list[LoopCandidate], radius: int) -> list[LoopCandidate]:
+    """Drop each candidate (i, j) that lies within ``radius`` frames (in both i and j) of a better-ranked one.
+
+    Neighbouring keyframe pairs close the same loop: verifying all of them costs a registration each and
+    adds little. candidates: best first. Returns the survivors in their order.
+    """
+    kept: list[LoopCandidate] = []
+    for c in candidates:
+        if all(abs(c.i - k.i) >= radius or abs(c.j - k.j) >= radius for k in kept):
+            kept.append(c)
+    return kept

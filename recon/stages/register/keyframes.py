@@ -1,0 +1,102 @@
+"""Keyframe selection (``register.keyframes``): every n-th usable frame, or a new one when the tracked motion grows.
+
+The selector also records each examined frame's status (usable depth or not) and, for the ``motion`` policy, the
+pose of every frame it tracked against its keyframe.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+
+from recon.check import GeometricCheck
+from recon.config import RegisterConfig
+from recon.framecache import FrameGetter, valid_depth_pixels
+from recon.geometry import rotation_angle_deg
+from recon.odometry import refine_pose
+from recon.types import Frame
+
+
+class KeyframeSelector:
+    """Yields keyframes (frame index, Frame) in order and records every examined frame's status.
+
+    ``every_n``: the first usable frame of each window of ``keyframes.every`` frames, plus the last usable
+    frame. ``motion``: tracks each frame against the current keyframe with ``refine_pose`` and starts a new
+    keyframe when tracking fails, the motion or gap grows too large, or the depth overlap drops.
+    """
+
+    def __init__(self, frames: FrameGetter, n: int, config: RegisterConfig) -> None:
+        self.frames, self.n, self.config = frames, n, config
+        self.check = GeometricCheck(config.check)
+        self.status = np.full(n, -1, dtype=np.int8)
+        self.tracked: dict[int, tuple[int, np.ndarray]] = {}
+
+    def usable(self, index: int) -> tuple[bool, Frame | None]:
+        frame = self.frames(index)
+        ok = valid_depth_pixels(frame) >= self.config.keyframes.min_depth_pixels
+        self.status[index] = 1 if ok else 0
+        return ok, frame
+
+    def __iter__(self) -> Iterator[tuple[int, Frame]]:
+        if self.config.keyframes.policy == "motion":
+            yield from self._by_motion()
+        else:
+            yield from self._every_n()
+
+    def _every_n(self) -> Iterator[tuple[int, Frame]]:
+        step, last = self.config.keyframes.every, -1
+        for start in range(0, self.n, step):
+            for f in range(start, min(start + step, self.n)):
+                ok, frame = self.usable(f)
+                if ok:
+                    assert frame is not None
+                    last = f
+                    yield f, frame
+                    break
+        for f in range(self.n - 1, last, -1):  # end on the last usable frame, so no frame lies past the last keyframe
+            if self.status[f] == -1:
+                ok, frame = self.usable(f)
+                if ok:
+                    assert frame is not None
+                    yield f, frame
+                    return
+
+    def _by_motion(self) -> Iterator[tuple[int, Frame]]:
+        cfg = self.config
+        key: tuple[int, Frame] | None = None
+        last: tuple[int, Frame] | None = None
+        T_prev = np.eye(4)
+        for f in range(self.n):
+            ok, frame = self.usable(f)
+            if not ok:
+                continue
+            assert frame is not None
+            last = (f, frame)
+            if key is None or f - key[0] >= cfg.keyframes.max_gap or not self._keep(key[1], frame, T_prev, f):
+                key, T_prev = (f, frame), np.eye(4)
+                yield f, frame
+            else:
+                T_prev = self.tracked[f][1]
+        if key is not None and last is not None and last[0] != key[0]:
+            # End on the last usable frame, so that no frame lies past the last keyframe.
+            del self.tracked[last[0]]
+            yield last
+
+    def _keep(self, key_frame: Frame, frame: Frame, T_prev: np.ndarray, f: int) -> bool:
+        """Track ``frame`` against the keyframe; True (and recorded) while it stays within the thresholds."""
+        cfg = self.config
+        ref = refine_pose(key_frame, frame, T_prev, cfg.refine)
+        if not ref.accepted:
+            return False
+        T = ref.T_a_b
+        if (
+            np.linalg.norm(T[:3, 3]) > cfg.keyframes.translation
+            or rotation_angle_deg(T[:3, :3]) > cfg.keyframes.rotation_deg
+        ):
+            return False
+        ov = self.check.overlap(key_frame, frame, T)
+        if ov.overlap < cfg.keyframes.min_overlap:
+            return False
+        self.tracked[f] = (key_frame.index, T)
+        return True

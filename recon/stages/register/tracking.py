@@ -1,0 +1,125 @@
+"""Tracking the frames between keyframes: against a TSDF model of the frames before them (``register.tracking``),
+or by RGB-D odometry to their keyframe (``register.intermediate=odometry``)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+
+from recon.config import RegisterConfig
+from recon.framecache import FrameGetter, valid_depth_pixels
+from recon.geometry import invert_pose, scale_motion
+from recon.odometry import refine_pose, subsample_frame
+from recon.tsdf import TsdfVolume
+from recon.types import Frame, Intrinsics
+
+logger = logging.getLogger(__name__)
+
+_MODEL_MIN_COVERAGE = 0.5
+"""Frame-to-model tracking needs the model's ray cast to cover this fraction of the frame's valid depth."""
+
+
+class ModelTracker:
+    """Frame-to-model tracking (``register.tracking``): a TSDF (``recon.tsdf.TsdfVolume``) of the frames
+    tracked since the model last (re)started, in the model's own world frame (that first frame's camera).
+
+    ``pose`` is the last keyframe's pose in that frame. Frames are fused and ray cast at the odometry's
+    resolution (``refine.width``) and tracked by ``refine_pose`` with ``tracking.method`` and the tighter
+    ``tracking.depth_outlier``. Only accepted poses are fused, so a wrong pose never enters the model.
+    """
+
+    def __init__(self, config: RegisterConfig) -> None:
+        self.config = config
+        self.volume: TsdfVolume | None = None
+        self.pose = np.eye(4)
+
+    @property
+    def mature(self) -> bool:
+        """Whether the model holds ``tracking.min_frames`` frames, so that its poses are used."""
+        return self.volume is not None and self.volume.frames_integrated >= self.config.tracking.min_frames
+
+    def restart(self, frame: Frame) -> None:
+        """A new model holding only ``frame``, at the identity."""
+        track = self.config.tracking
+        self.volume = TsdfVolume(track.voxel_size, track.trunc_voxel_multiplier, 0.0, self.config.refine.depth_max)
+        self.pose = np.eye(4)
+        color, depth, intr = self._view(frame)
+        self.volume.integrate(color, depth, self.pose, intr)
+
+    def track(self, frame: Frame, T_model_guess: np.ndarray) -> np.ndarray | None:
+        """``frame``'s pose in the model frame, tracked against the model ray cast at ``T_model_guess``, and fused;
+        None (nothing fused) when the cast covers too little of the frame or the odometry is not accepted
+        (``refine_pose``'s fitness and ``refine.max_*`` bounds)."""
+        assert self.volume is not None
+        cfg = self.config
+        color, depth, intr = self._view(frame)
+        weight = min(cfg.tracking.weight_threshold, float(self.volume.frames_integrated))
+        model_color, model_depth = self.volume.ray_cast(T_model_guess, intr, depth, weight)
+        # The fitness counts the frame's pixels with a match; the model's view may cover less of the frame (parts
+        # not yet fused), which lowers the fitness a correct pose reaches in proportion.
+        coverage = min(1.0, np.count_nonzero(model_depth) / max(np.count_nonzero(depth), 1))
+        if coverage < _MODEL_MIN_COVERAGE:
+            logger.debug("frame %d: frame-to-model tracking not used: model coverage %.2f", frame.index, coverage)
+            return None
+        model_view = Frame(-1, frame.timestamp, model_color, model_depth, intr)
+        view = Frame(frame.index, frame.timestamp, color, depth, intr)
+        track_cfg = replace(
+            cfg.refine,
+            method=cfg.tracking.method,
+            min_fitness=cfg.refine.min_fitness * coverage,
+            depth_outlier=cfg.tracking.depth_outlier,
+            depth_huber=cfg.tracking.depth_outlier / 2,
+        )
+        ref = refine_pose(model_view, view, np.eye(4), track_cfg)
+        if not ref.accepted:
+            logger.debug("frame %d: frame-to-model tracking not used: %s", frame.index, ref.reason)
+            return None
+        T_model = T_model_guess @ ref.T_a_b
+        self.volume.integrate(color, depth, T_model, intr)
+        return T_model
+
+    def _view(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
+        """(colour, depth, intrinsics) of ``frame`` at the odometry's resolution (``subsample_frame``)."""
+        cfg = self.config
+        return subsample_frame(frame, min(1.0, cfg.refine.width / frame.depth.shape[1]), cfg.refine.depth_max)
+
+
+def track_between(
+    frames: FrameGetter,
+    keyframes: list[int],
+    segments: list[int],
+    poses: list[np.ndarray],
+    config: RegisterConfig,
+    skip: set[int],
+) -> dict[int, tuple[int, np.ndarray]]:
+    """``T_k_f`` by RGB-D odometry for the frames f between consecutive keyframes k, k' of a segment, except
+    those in ``skip`` (already tracked against the model, which is the better estimate).
+
+    keyframes, segments, poses: per keyframe its frame index, segment and chained ``T_world_cam`` (4, 4).
+
+    Each odometry starts from the chained relative pose T_k_k' interpolated at f's position (so a fast
+    motion still starts near the answer); frames whose refinement is rejected are left to interpolation.
+    """
+    out: dict[int, tuple[int, np.ndarray]] = {}
+    ks, segs = keyframes, segments
+    for p in range(len(ks) - 1):
+        if segs[p] != segs[p + 1] or ks[p + 1] - ks[p] < 2:
+            continue
+        key = frames(ks[p])
+        if key is None:
+            continue
+        T_k_next = invert_pose(poses[p]) @ poses[p + 1]
+        for f in range(ks[p] + 1, ks[p + 1]):
+            if f in skip:
+                continue
+            frame = frames(f)
+            if valid_depth_pixels(frame) < config.keyframes.min_depth_pixels:
+                continue
+            assert frame is not None
+            init = scale_motion(T_k_next, (f - ks[p]) / (ks[p + 1] - ks[p]))
+            ref = refine_pose(key, frame, init, config.refine)
+            if ref.accepted:
+                out[f] = (ks[p], ref.T_a_b)
+    return out

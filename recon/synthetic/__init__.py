@@ -1,0 +1,29 @@
+"""Synthetic RGB-D sequences with exact ground truth: a textured room seen by a looping camera. The room and
+its ray casting are in ``scene``, the procedural textures in ``texture``, the sequence (settings, camera path,
+depth noise, rendering, surface samples, writing as a TUM folder) in ``render``. The names callers use are
+re-exported here.
+"""
+
+from recon.synthetic.render import (
+    DEFAULT_INTRINSICS,
+    SyntheticConfig,
+    SyntheticSequence,
+    camera_path,
+    render_sequence,
+    sample_surface,
+    write_synthetic,
+)
+from recon.synthetic.scene import ROOM_SIZE, SyntheticScene, make_scene
+
+__all__ = [
+    "DEFAULT_INTRINSICS",
+    "ROOM_SIZE",
+    "SyntheticConfig",
+    "SyntheticScene",
+    "SyntheticSequence",
+    "camera_path",
+    "make_scene",
+    "render_sequence",
+    "sample_surface",
+    "write_synthetic",
+]

@@ -1,0 +1,259 @@
+"""The register stage's refinement: chained odometry / ICP stages, and the fallback to the motion guess.
+
+Frames come from the synthetic room (``recon.synthetic``, 320 x 240, exact poses), so each refined pose is
+compared with the true relative pose ``T_a_b = inv(T_world_a) T_world_b``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from recon.config import RefineConfig, RegisterConfig, TrackingConfig, refine_stages
+from recon.errors import ConfigError
+from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp
+from recon.odometry import pair_depth_max, refine_pose
+from recon.pairwise import make_method
+from recon.pairwise.base import PairwiseMethodBase
+from recon.pairwise.refined import RefinedRegistration
+from recon.stages.register import register_sequence
+from recon.stages.register.tracking import ModelTracker
+from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
+from recon.types import Frame, PairResult
+
+GAP = 4  # frames between the two frames of a pair (about 8 cm and 3 deg of motion)
+
+
+@pytest.fixture(scope="module")
+def room() -> SyntheticSequence:
+    return render_sequence(SyntheticConfig(n_frames=GAP + 1, width=320, height=240))
+
+
+@pytest.fixture(scope="module")
+def pair(room: SyntheticSequence) -> tuple[Frame, Frame, np.ndarray]:
+    seq = room.to_sequence()
+    return seq[0], seq[GAP], invert_pose(room.poses[0]) @ room.poses[GAP]
+
+
+def pose_error(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(metres, degrees) between two poses."""
+    d = invert_pose(truth) @ T
+    return float(np.linalg.norm(d[:3, 3])), float(rotation_angle_deg(d[:3, :3]))
+
+
+def perturbed(T: np.ndarray, metres: float, degrees: float) -> np.ndarray:
+    """``T`` moved by ``metres`` along a fixed direction and rotated by ``degrees`` about a fixed axis."""
+    axis = np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5])
+    direction = np.array([0.6, 0.0, -0.8])
+    return T @ make_pose(so3_exp(np.radians(degrees) * axis), metres * direction)
+
+
+def test_refine_stages_parse_and_reject_unknown_names() -> None:
+    assert refine_stages("hybrid") == ["hybrid"]
+    assert refine_stages("point-to-plane+icp") == ["point-to-plane", "icp"]
+    with pytest.raises(ConfigError, match="one or more of"):
+        refine_stages("hybrid+nope")
+    with pytest.raises(ConfigError, match="one or more of"):
+        refine_stages("")
+
+
+@pytest.mark.parametrize("method", ["hybrid", "icp", "colored-icp", "point-to-plane+icp", "hybrid+icp"])
+def test_each_refinement_recovers_the_true_pose_from_a_perturbed_start(
+    pair: tuple[Frame, Frame, np.ndarray], method: str
+) -> None:
+    frame_a, frame_b, truth = pair
+    start = perturbed(truth, 0.02, 1.5)
+    assert pose_error(start, truth)[0] > 0.019
+    ref = refine_pose(frame_a, frame_b, start, RefineConfig(method=method))
+    assert ref.accepted, ref.reason
+    metres, degrees = pose_error(ref.T_a_b, truth)
+    # ICP on 2 cm voxels of 160-pixel-wide clouds is biased by a few millimetres on this room.
+    assert metres < 0.006 and degrees < 0.3, (method, metres, degrees)
+    assert ref.fitness > 0.8
+
+
+def test_the_depth_limit_rises_only_for_a_scene_mostly_beyond_it(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """``refine.depth_max`` (3 m) holds while half of each frame's depth lies within it; otherwise the limit is
+    the farther frame's median depth, at most ``refine.depth_max_far`` (4 m)."""
+    frame_a, _, _ = pair
+    config = RefineConfig()
+
+    def flat(depth: float) -> Frame:
+        return replace(frame_a, depth=np.full_like(frame_a.depth, depth))
+
+    assert pair_depth_max(flat(2.0), flat(2.0), config) == 3.0
+    assert pair_depth_max(flat(2.0), flat(3.5), config) == pytest.approx(3.5)
+    assert pair_depth_max(flat(5.0), flat(2.0), config) == 4.0
+    assert pair_depth_max(flat(3.5), flat(3.5), replace(config, depth_keep=0.0)) == 3.0
+
+
+def test_a_scene_beyond_the_depth_limit_is_still_refined(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """The room at twice its size (depth and motion doubled), without its depth nearer than 3 m: at the fixed
+    3 m limit nothing is left to refine with; the raised limit recovers the pose."""
+    frame_a, frame_b, truth = pair
+
+    def far(frame: Frame) -> Frame:
+        depth = 2.0 * frame.depth
+        return replace(frame, depth=np.where(depth > 3.0, depth, 0.0).astype(np.float32))
+
+    far_a, far_b = far(frame_a), far(frame_b)
+    far_truth = truth.copy()
+    far_truth[:3, 3] *= 2.0
+    start = perturbed(far_truth, 0.02, 1.5)
+    fixed = refine_pose(far_a, far_b, start, RefineConfig(depth_keep=0.0))
+    assert not fixed.accepted and "no valid depth" in fixed.reason
+    raised = refine_pose(far_a, far_b, start, RefineConfig())
+    assert raised.accepted, raised.reason
+    metres, degrees = pose_error(raised.T_a_b, far_truth)
+    assert metres < 0.01 and degrees < 0.2, (metres, degrees)
+
+
+def test_icp_stages_start_from_the_previous_stage(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """ICP alone from 8 cm off diverges or stalls beyond its correspondence distance; after odometry it
+    finishes the job."""
+    frame_a, frame_b, truth = pair
+    start = np.eye(4)  # about 8 cm and 3 deg from the truth
+    alone = refine_pose(frame_a, frame_b, start, RefineConfig(method="icp"), bounds=(1.0, 90.0))
+    chained = refine_pose(frame_a, frame_b, start, RefineConfig(method="hybrid+icp"), bounds=(1.0, 90.0))
+    assert chained.accepted, chained.reason
+    assert pose_error(chained.T_a_b, truth)[0] < 0.006
+    assert not alone.accepted or pose_error(alone.T_a_b, truth)[0] > pose_error(chained.T_a_b, truth)[0]
+
+
+class _Fixed(PairwiseMethodBase):
+    """A pairwise method that always answers the same pose (a stand-in for a wrong learned estimate)."""
+
+    name = "fixed"
+
+    def __init__(self, T: np.ndarray, success: bool = True) -> None:
+        self.T, self.success = T, success
+
+    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+        if not self.success:
+            return PairResult.failed("no correspondences")
+        return PairResult(self.T, True, confidence=0.9, information=np.eye(6))
+
+
+def test_a_wrong_base_pose_falls_back_to_refining_the_motion_guess(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """The base pose is 15 cm off: its refinement moves too far (rejected) and the unrefined pose fails the
+    depth check. Refining the motion guess (the identity here, 8 cm off) succeeds and is used."""
+    frame_a, frame_b, truth = pair
+    wrong = perturbed(truth, 0.15, 8.0)
+    method = RefinedRegistration(_Fixed(wrong), RegisterConfig(refine=RefineConfig(method="hybrid+icp")))
+    without_guess = method.estimate_many([(frame_a, frame_b)])[0]
+    assert not without_guess.success
+    with_guess = method.estimate_many([(frame_a, frame_b)], [np.eye(4)])[0]
+    assert with_guess.success, with_guess.result.reason
+    assert with_guess.refined and with_guess.fallback
+    metres, degrees = pose_error(with_guess.result.T_a_b, truth)
+    assert metres < 0.006 and degrees < 0.3
+    assert np.linalg.eigvalsh(with_guess.result.information)[0] > 0
+
+
+def test_a_good_base_pose_is_kept_and_the_guess_not_used(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    frame_a, frame_b, truth = pair
+    method = RefinedRegistration(_Fixed(perturbed(truth, 0.01, 0.5)), RegisterConfig())
+    estimate = method.estimate_many([(frame_a, frame_b)], [perturbed(truth, 0.2, 10.0)])[0]
+    assert estimate.success and estimate.refined and not estimate.fallback
+    assert pose_error(estimate.result.T_a_b, truth)[0] < 0.004
+
+
+def test_a_failed_base_method_uses_the_guess_and_reports_both_reasons(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    frame_a, frame_b, truth = pair
+    method = RefinedRegistration(_Fixed(np.eye(4), success=False), RegisterConfig())
+    estimate = method.estimate_many([(frame_a, frame_b)], [np.eye(4)])[0]
+    assert estimate.success and estimate.fallback
+    assert pose_error(estimate.result.T_a_b, truth)[0] < 0.004
+    # A guess far outside the bounds of refine.guess_max_translation cannot rescue it.
+    tight = RegisterConfig(refine=RefineConfig(guess_max_translation=0.01))
+    failed = RefinedRegistration(_Fixed(np.eye(4), success=False), tight).estimate_many(
+        [(frame_a, frame_b)], [np.eye(4)]
+    )[0]
+    assert not failed.success
+    assert "no correspondences" in failed.result.reason and "motion guess" in failed.result.reason
+
+
+def test_the_model_tracks_a_near_guess_and_rejects_a_far_one(
+    pair: tuple[Frame, Frame, np.ndarray],
+) -> None:
+    """Frame-to-model tracking: a pose 2 cm off is pulled to within 1 cm of the truth (point-to-plane odometry at
+    320 pixels against a model of one frame 8 cm away) and the frame joins the model; a guess 30 cm off moves
+    beyond the odometry's bounds, so the frame is neither tracked nor fused."""
+    frame_a, frame_b, truth = pair
+    tracker = ModelTracker(RegisterConfig())
+    tracker.restart(frame_a)
+    assert tracker.volume is not None and tracker.volume.frames_integrated == 1
+    assert tracker.track(frame_b, perturbed(truth, 0.3, 10.0)) is None
+    assert tracker.volume.frames_integrated == 1
+    tracked = tracker.track(frame_b, perturbed(truth, 0.02, 1.0))
+    assert tracked is not None
+    metres, degrees = pose_error(tracked, truth)
+    assert metres < 0.01 and degrees < 0.3
+    assert tracker.volume.frames_integrated == 2
+
+
+class _Truth(PairwiseMethodBase):
+    """A pairwise method that answers the true relative pose of the frames' ground truth."""
+
+    name = "truth"
+
+    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+        assert frame_a.T_world_cam is not None and frame_b.T_world_cam is not None
+        T = invert_pose(frame_a.T_world_cam) @ frame_b.T_world_cam
+        return PairResult(T, True, confidence=0.9, information=np.eye(6))
+
+
+@pytest.fixture(scope="module")
+def noisy_room() -> SyntheticSequence:
+    """31 frames at 320 x 240 with Kinect-like depth noise (4 mm at 1 m, growing with depth squared)."""
+    return render_sequence(SyntheticConfig(n_frames=31, width=320, height=240, depth_noise_std=0.004))
+
+
+def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_between(
+    noisy_room: SyntheticSequence,
+) -> None:
+    """Each consecutive keyframe edge comes from the model and every frame between keyframes is tracked against
+    it, within 2.5 cm of the truth (the first edges, against a model of a few frames, are the worst)."""
+    seq = noisy_room.to_sequence()
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=1))
+    result = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), config)
+    odometry = [e for e in result.edges if e.kind == "odometry"]
+    assert len(odometry) == len(result.keyframes) - 1 == result.counts["model_tracked"]
+    assert set(result.tracked_frames.tolist()) == set(range(31)) - set(result.keyframes.tolist())
+    poses = noisy_room.poses
+    for f, anchor, T in zip(result.tracked_frames, result.tracked_anchor, result.tracked_relative, strict=True):
+        metres, degrees = pose_error(T, invert_pose(poses[anchor]) @ poses[f])
+        assert metres < 0.025 and degrees < 0.5, (f, metres, degrees)
+    # By default a sequence this short (31 < tracking.min_sequence_frames) is registered frame to frame.
+    untracked = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), RegisterConfig())
+    assert untracked.counts["model_tracked"] == 0 and len(untracked.tracked_frames) == 0
+    assert untracked.counts["skip"] > 0 == result.counts["skip"]  # model-tracked edges replace the skip edges
+
+
+def test_a_young_model_tracks_but_its_poses_are_not_used(noisy_room: SyntheticSequence) -> None:
+    """Until the model holds ``tracking.min_frames`` frames, edges stay frame to frame and the frames between are
+    left to interpolation; from then on the model's poses are used."""
+    seq = noisy_room.to_sequence()
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=10))
+    result = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
+    # The model holds keyframe 0 and frames 1-4 when keyframe 5 is tracked, frames 0-9 at keyframe 10.
+    assert result.counts["model_tracked"] == len([k for k in result.keyframes if k >= 10])
+    assert set(result.tracked_frames.tolist()) == {f for f in range(10, 31)} - set(result.keyframes.tolist())
+
+
+def test_odometry_for_the_frames_between_keeps_the_models_poses(noisy_room: SyntheticSequence) -> None:
+    """``intermediate=odometry`` tracks only the frames the model left: those before the model is used get
+    frame-to-keyframe odometry, the model-tracked ones keep the model's pose."""
+    seq = noisy_room.to_sequence()
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=10))
+    model_only = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
+    both = register_sequence(
+        seq.__getitem__, seq.timestamps, make_method("identity"), replace(config, intermediate="odometry")
+    )
+    between = set(range(31)) - set(both.keyframes.tolist())
+    assert set(both.tracked_frames.tolist()) == between
+    # Frames 1-4 and 6-9, before the model holds 10 frames; the model's runs are not bit-reproducible
+    # (Open3D's ray cast and odometry differ by ~0.5 mm between runs), so the split is counted.
+    assert both.counts["odometry_tracked"] == len(between) - len(model_only.tracked_frames) == 8
