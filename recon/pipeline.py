@@ -12,48 +12,39 @@ The input is prepared first (``recon.stages.prepare``); then the stages, in orde
 6. ``export``    ``recon.stages.export.files.export_results``: mesh, trajectories, pose graph, plot; then the
                  report (``recon.stages.export.report``)
 
-Caching (``recon.rundir``): each stage's result is stored through ``recon.stages.records`` (arrays + JSON meta).
-Its fingerprint hashes the input's fingerprint (``sequence_fingerprint``), the stage's config sections and the
-previous stage's fingerprint. A stage whose recorded fingerprint matches (and whose outputs still have their
-recorded hashes) is loaded instead of run; so changing ``fuse.voxel_size`` reruns fuse and export only, and
-``force="register"`` reruns register and everything after it. report.json, report.html and config.yaml are
-rewritten by every invocation (cheap).
-
-Segments: when tracking is lost for good, the register stage starts a new segment. Each segment is optimised
-on its own; the one covering most frames is fused and exported. Bad input that leaves nothing to reconstruct
-(no frames, one frame, no frame with usable depth, an empty mesh) raises a one-line ``ReconError``; the stages
-already finished stay valid in the run directory.
+Caching (``recon.rundir``): each stage's result is stored through ``recon.stages.records`` (arrays + JSON meta),
+under a fingerprint of the input (``sequence_fingerprint``), the stage's config sections and the previous stage's
+fingerprint; a stage whose fingerprint (and outputs' hashes) match is loaded instead of run. So changing
+``fuse.voxel_size`` reruns fuse and export only, and ``force="register"`` reruns register and all after it.
+report.json, report.html and config.yaml are rewritten by every invocation. Input that leaves nothing to
+reconstruct raises a one-line ``ReconError``; the stages already finished stay valid in the run directory.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
-import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from recon.config import Config, config_dict, to_yaml
 from recon.errors import ConfigError, ReconError
-from recon.framecache import FrameCache, valid_depth_pixels
+from recon.framecache import FrameCache
 from recon.pairwise.base import PairwiseMethod
 from recon.pairwise.refined import RefinedRegistration
 from recon.rundir import RunDir, fingerprint
 from recon.stages import checkpoints, records
 from recon.stages.export.files import export_results
 from recon.stages.export.report import build_report, write_report
-from recon.stages.fuse import fuse_frames
+from recon.stages.fuse import fuse_main_segment
 from recon.stages.loops import LoopsResult, detect_loops
 from recon.stages.optimize import OptimizeResult, optimize_segments
 from recon.stages.prepare import PreparedSequence, prepare_sequence, sequence_fingerprint
 from recon.stages.register import RegisterResult, register_sequence
-from recon.types import Frame, Mesh, Sequence
+from recon.types import Mesh, Sequence
 
 __all__ = ["STAGES", "RunResult", "StageProgress", "StageRecord", "run_pipeline"]
 
@@ -164,7 +155,7 @@ class _Run:
                 skip=lambda: self._train_skip_reason() is not None,
             ),
             "register": _Stage(
-                ("register", "model", "loops"), self._compute_register, RegisterResult, extra=self._register_extra
+                ("register", "model"), self._compute_register, RegisterResult, extra=self._register_extra
             ),
             "loops": _Stage(("loops",), self._compute_loops, LoopsResult),
             "optimize": _Stage(("optimize",), self._compute_optimize, OptimizeResult),
@@ -249,27 +240,14 @@ class _Run:
         return {"init": checkpoints.file_fingerprint(init) if init is not None else "random-init"}
 
     def _compute_train(self) -> Any:
-        import torch
-
-        from recon.train.adapt import adapt_model
+        from recon.train.adapt import adapt_model, reset_work_dir
 
         folder = self.rundir.stage_folder("train")
-        marker = folder / "FINGERPRINT"
-        # train() resumes from its own checkpoint: right after a kill, wrong after a config change.
-        if self.forcing or not marker.is_file() or marker.read_text().strip() != self.fingerprints["train"]:
-            shutil.rmtree(folder)
-            folder.mkdir(parents=True)
-            self.rundir.write_text(f"stages/train/{marker.name}", self.fingerprints["train"] + "\n")
+        reset_work_dir(folder, self.fingerprints["train"], force=self.forcing)
         init = checkpoints.init_checkpoint(self.config)
         if init is None and self.config.register.checkpoint != "random-init":
-            logger.warning(
-                "no shipped weights at %s: the train stage starts from a random init", checkpoints.SHIPPED_WEIGHTS
-            )
-        threads = torch.get_num_threads()  # train() sets its own thread count; later stages keep the caller's
-        try:
-            return adapt_model(self.sequence, self.config, folder, init, progress=self._stage_progress("train"))
-        finally:
-            torch.set_num_threads(threads)
+            logger.warning("no shipped weights at %s: training starts from a random init", checkpoints.SHIPPED_WEIGHTS)
+        return adapt_model(self.sequence, self.config, folder, init, progress=self._stage_progress("train"))
 
     # ------------------------------------------------------------------------------------- register
 
@@ -332,32 +310,15 @@ class _Run:
 
     def _compute_fuse(self) -> tuple[Mesh, dict[str, Any]]:
         optimized: OptimizeResult = self.get("optimize")
-        cfg = self.config.fuse
-        chosen = optimized.main_frames[:: max(cfg.every_kth, 1)]
-        stats = {"frames": len(chosen), "no_depth": 0}
-        empty = np.zeros((self.sequence.intrinsics.height, self.sequence.intrinsics.width, 3), dtype=np.uint8)
-        cache = self._frames(capacity=1)
-
-        def frames() -> Iterator[Frame | tuple[np.ndarray, np.ndarray]]:
-            for f in chosen:
-                frame = cache.get(int(f))
-                if valid_depth_pixels(frame) == 0:
-                    stats["no_depth"] += 1
-                yield frame if frame is not None else (empty, np.zeros(empty.shape[:2], dtype=np.float32))
-
-        # every_kth is applied above, so that skipped frames are never decoded.
-        poses, intrinsics = optimized.frame_poses[chosen], self.sequence.intrinsics
-        once = dataclasses.replace(cfg, every_kth=1)
-        mesh = fuse_frames(frames(), poses, intrinsics, once, progress=self._stage_progress("fuse"))
-        if mesh.is_empty:
-            raise ReconError(
-                "fusion produced an empty mesh: check the depth units and fuse.depth_min / fuse.depth_max "
-                f"({cfg.depth_min}-{cfg.depth_max} m), and that at least fuse.weight_threshold frames see the scene"
-            )
-        mesh = mesh.canonical()
-        stats.update(vertices=len(mesh.vertices), triangles=len(mesh.triangles))
-        stats["unreadable"] = {str(f): reason for f, reason in sorted(cache.unreadable.items())}  # fused blank
-        return mesh, stats
+        main = optimized.main_frames
+        return fuse_main_segment(
+            self._frames(capacity=1),
+            main,
+            optimized.frame_poses[main],
+            self.sequence.intrinsics,
+            self.config.fuse,
+            self._stage_progress("fuse"),
+        )
 
     def _save_fuse(self, result: tuple[Mesh, dict[str, Any]]) -> list[Path]:
         mesh, stats = result

@@ -3,7 +3,8 @@
 - **Isolation**: a worker that dies (a segfault, the OOM killer, ``kill -9``) is replaced by its nanny and Dask
   reruns its task elsewhere; a task that kills ``distributed.scheduler.allowed-failures`` + 1 workers (3 + 1 by
   default) becomes ``KilledWorker`` and is recorded as failed. Failed attempts are retried ``retries`` times,
-  then recorded with their error.
+  then recorded with their error; a ``ReconError`` (bad input, config or checkpoint) is not retried
+  (``recon.batch.job.retryable``).
 - **Resumption**: a rerun skips complete sequences (``recon.batch.summary.read_result``) without starting a
   cluster when nothing is left, and redoes only what is missing or failed (the pipeline itself resumes per
   stage).

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from recon.batch.summary import ERROR_NAME, MARKER_NAME, REPORT_NAME, one_line, read_result, report_metrics
-from recon.errors import ConfigError
+from recon.errors import ReconError, RunDirError
 from recon.io.formats.json import write_json
 
 logger = logging.getLogger(__name__)
@@ -85,6 +85,13 @@ def _run_pipeline(job: Job) -> dict[str, Any]:
     return json.loads((Path(job.run_dir) / REPORT_NAME).read_text(encoding="utf-8"))
 
 
+def retryable(exc: BaseException) -> bool:
+    """Whether another attempt could succeed: not for a user's mistake (bad input, config or checkpoint: a
+    ``ReconError``), which fails the same way every time; yes for anything else, and for a run directory that
+    another process held (``RunDirError``), which may be free by then."""
+    return isinstance(exc, RunDirError) or not isinstance(exc, ReconError)
+
+
 def _failure(job: Job, exc: BaseException, wall_s: float) -> dict[str, Any]:
     """The failure dict of an attempt, also written (with the traceback) to the run directory's error file."""
     logger.warning("%s: attempt %d failed: %s", job.name, job.attempt, one_line(exc))
@@ -94,7 +101,7 @@ def _failure(job: Job, exc: BaseException, wall_s: float) -> dict[str, Any]:
         "error": one_line(exc),
         "wall_s": round(wall_s, 3),
         "attempt": job.attempt,
-        "retryable": not isinstance(exc, ConfigError),
+        "retryable": retryable(exc),
     }
     trace = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
     with contextlib.suppress(OSError):

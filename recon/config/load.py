@@ -198,6 +198,7 @@ def validate(config: Config) -> None:
 def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     """(key, whether its value is fine, what is expected) for every range check."""
     reg, fuse, opt = c.register, c.fuse, c.optimize
+    yield "input.step", c.input.step >= 1, ">= 1"
     yield "register.keyframes.every", reg.keyframes.every >= 1, ">= 1"
     yield "register.keyframes.max_gap", reg.keyframes.max_gap >= 1, ">= 1"
     yield "register.refine.width", reg.refine.width >= 16, ">= 16"

@@ -13,17 +13,21 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from recon.config import FuseConfig
+from recon.errors import ReconError
+from recon.framecache import FrameCache, valid_depth_pixels
 from recon.tsdf import TsdfVolume
 from recon.types import Frame, Intrinsics, Mesh
 
-__all__ = ["ProgressCallback", "fuse_frames", "remove_small_fragments", "triangle_components"]
+__all__ = ["ProgressCallback", "fuse_frames", "fuse_main_segment", "remove_small_fragments", "triangle_components"]
 
 logger = logging.getLogger(__name__)
 
@@ -35,6 +39,49 @@ FrameInput = tuple[np.ndarray, np.ndarray] | Frame
 
 
 # ------------------------------------------------------------------------------------------------ fusion
+
+
+def fuse_main_segment(
+    frames: FrameCache,
+    frame_indices: np.ndarray,
+    poses: np.ndarray,
+    intrinsics: Intrinsics,
+    config: FuseConfig,
+    progress: ProgressCallback | None = None,
+) -> tuple[Mesh, dict[str, Any]]:
+    """The fuse stage: every ``config.every_kth`` frame of ``frame_indices`` fused at its pose, in canonical order.
+
+    frames: the sequence's frames (decoded once each; a frame that cannot be decoded is fused blank and reported).
+    frame_indices: (M,) the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its
+    stats (frames fused, frames without depth, vertices, triangles, unreadable frames). ReconError for an empty mesh.
+    """
+    step = max(config.every_kth, 1)
+    chosen = np.asarray(frame_indices)[::step]
+    stats: dict[str, Any] = {"frames": len(chosen), "no_depth": 0}
+    blank = (
+        np.zeros((intrinsics.height, intrinsics.width, 3), np.uint8),
+        np.zeros((intrinsics.height, intrinsics.width), np.float32),
+    )
+
+    def decoded() -> Iterator[FrameInput]:
+        for f in chosen:
+            frame = frames.get(int(f))
+            if valid_depth_pixels(frame) == 0:
+                stats["no_depth"] += 1
+            yield frame if frame is not None else blank
+
+    # every_kth is applied here, so that skipped frames are never decoded.
+    once = replace(config, every_kth=1)
+    mesh = fuse_frames(decoded(), np.asarray(poses)[::step], intrinsics, once, progress=progress)
+    if mesh.is_empty:
+        raise ReconError(
+            "fusion produced an empty mesh: check the depth units and fuse.depth_min / fuse.depth_max "
+            f"({config.depth_min}-{config.depth_max} m), and that at least fuse.weight_threshold frames see the scene"
+        )
+    mesh = mesh.canonical()
+    stats.update(vertices=len(mesh.vertices), triangles=len(mesh.triangles))
+    stats["unreadable"] = {str(f): reason for f, reason in sorted(frames.unreadable.items())}  # fused blank
+    return mesh, stats
 
 
 def fuse_frames(

@@ -66,8 +66,6 @@ def prepare_sequence(source: str | os.PathLike | Sequence, config: Config) -> Pr
                 options[key] = getattr(cfg, key)
         sequence = open_sequence(Path(source), **options)
     name = sequence.source or sequence.name
-    if cfg.step < 1:
-        raise ConfigError(f"input.step must be >= 1, got {cfg.step}")
     stop = len(sequence) if cfg.stop < 0 else min(cfg.stop, len(sequence))
     if (cfg.start, stop, cfg.step) != (0, len(sequence), 1):
         sequence = sequence.select(range(cfg.start, stop, cfg.step))

@@ -11,22 +11,23 @@ truth never enters the loss). ``work_dir`` is the one path this stage sees: trai
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from recon.config import Config, ModelConfig
 from recon.geometry import relative_pose
+from recon.io.formats.atomic import atomic_write_text
 from recon.io.formats.checkpoint import load_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel, model_from_checkpoint
 from recon.model.losses import render_losses
 from recon.model.network import ARCHITECTURE_FIELDS
-from recon.train.loop import FrameCache, TrainProgress, pose_errors, train
+from recon.train.loop import ModelInputs, TrainProgress, pose_errors, train
 from recon.types import Sequence
 
 __all__ = ["AdaptResult", "adapt_model", "evaluation_pairs", "evaluate_model", "loss_gain"]
@@ -55,15 +56,6 @@ class AdaptResult:
     final_losses: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
     adopted: bool = True
-
-    def to_meta(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_meta(cls, meta: dict[str, Any]) -> AdaptResult:
-        data = dict(meta)
-        data["pairs"] = [tuple(p) for p in data.get("pairs", [])]
-        return cls(**data)
 
 
 def training_model_config(config: ModelConfig, init_checkpoint: Path | None) -> ModelConfig:
@@ -97,7 +89,7 @@ def evaluate_model(
     if not pairs:
         return {}
     cfg = model.config
-    frames = FrameCache([sequence], cfg.image_height, cfg.image_width, limit=2 * len(pairs))
+    frames = ModelInputs([sequence], cfg.image_height, cfg.image_width, limit=2 * len(pairs))
     was_training = model.training
     model.eval()
     sums: dict[str, float] = {}
@@ -119,6 +111,18 @@ def evaluate_model(
     return result
 
 
+def reset_work_dir(work_dir: Path, fingerprint: str, force: bool = False) -> None:
+    """Empty ``work_dir`` unless it holds this very training's checkpoints (``fingerprint``, stored beside them).
+
+    ``train`` resumes from the checkpoint it finds: right after a kill, wrong after a configuration change.
+    """
+    marker = work_dir / "FINGERPRINT"
+    if force or not marker.is_file() or marker.read_text().strip() != fingerprint:
+        shutil.rmtree(work_dir, ignore_errors=True)
+        work_dir.mkdir(parents=True)
+        atomic_write_text(marker, fingerprint + "\n")
+
+
 def adapt_model(
     sequence: Sequence,
     config: Config,
@@ -129,8 +133,23 @@ def adapt_model(
     """Fine-tune ``init_checkpoint`` (None: random init) on ``sequence`` for ``config.train.steps`` steps.
 
     Writes (and resumes from) ``work_dir/checkpoint.pt``; the adapted weights are ``work_dir/model.pt``.
-    Raises ReconError when the sequence is too short for the training pairs.
+    Raises ReconError when the sequence is too short for the training pairs. torch's thread count is the
+    caller's again afterwards (training sets its own).
     """
+    threads = torch.get_num_threads()
+    try:
+        return _adapt(sequence, config, work_dir, init_checkpoint, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _adapt(
+    sequence: Sequence,
+    config: Config,
+    work_dir: Path,
+    init_checkpoint: Path | None,
+    progress: Callable[[int, int], None] | None,
+) -> AdaptResult:
     start = time.perf_counter()
     mcfg = training_model_config(config.model, init_checkpoint)
     pairs = evaluation_pairs(len(sequence), config.train.frame_gap, config.train.val_pairs)

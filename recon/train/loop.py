@@ -71,10 +71,12 @@ def select_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-class FrameCache:
-    """Frames of a list of sequences resized to the model's input, decoded once and kept in memory.
+class ModelInputs:
+    """The model's inputs: frames of a list of sequences resized to its input size, decoded once and kept.
 
-    Reads only ``Sequence.load`` (images), never ground truth.
+    Not ``recon.framecache.FrameCache`` (full-resolution frames of one sequence, LRU): training samples pairs all
+    over several sequences and needs the small resized arrays only. Reads only ``Sequence.load`` (images), never
+    ground truth.
     """
 
     def __init__(self, sequences: list[Sequence], height: int, width: int, limit: int = 4000) -> None:
@@ -150,7 +152,7 @@ def validate(
     """Pose error of the test-time model on ground-truth pairs (monitoring only, never a loss)."""
     if not pairs:
         return {}
-    frames = FrameCache(sequences, model.config.image_height, model.config.image_width)
+    frames = ModelInputs(sequences, model.config.image_height, model.config.image_width)
     was_training = model.training
     model.eval()
     rot, trans = [], []
@@ -209,7 +211,7 @@ def train(
     if tcfg.num_threads > 0:
         torch.set_num_threads(tcfg.num_threads)
     sampler = PairSampler(sequences, tcfg.frame_gap, tcfg.gap_jitter)
-    frames = FrameCache(sequences, mcfg.image_height, mcfg.image_width, tcfg.cache_frames)
+    frames = ModelInputs(sequences, mcfg.image_height, mcfg.image_width, tcfg.cache_frames)
     torch.manual_seed(tcfg.seed)
     model = RegistrationModel(mcfg).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=tcfg.lr, betas=(tcfg.beta1, tcfg.beta2))

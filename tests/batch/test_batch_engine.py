@@ -112,7 +112,7 @@ def test_batch_on_local_cluster_isolates_failures_and_resumes(sequences: dict[st
     rows = {s.name: s for s in summary.sequences}
     assert [rows[n].status for n in ("room-a", "room-b", "broken")] == ["ok", "ok", "failed"]
     assert "InputError" in rows["broken"].error and "does not exist" in rows["broken"].error
-    assert rows["broken"].attempts == 2  # retried once, then recorded
+    assert rows["broken"].attempts == 1  # an input error fails the same way again: recorded, not retried
     assert calls[0] == (0, 3) and calls[-1] == (3, 3)
     data = json.loads((out / "summary.json").read_text())
     for row in data["sequences"]:

@@ -75,6 +75,7 @@ def test_every_renamed_key_has_a_home_and_no_removed_key_is_read() -> None:
 @pytest.mark.parametrize(
     ("override", "key"),
     [
+        ("input.step=0", "input.step"),
         ("register.keyframes.policy=sometimes", "register.keyframes.policy"),
         ("register.keyframes.every=0", "register.keyframes.every"),
         ("register.refine.method=hybrid+nope", "register.refine.method"),

@@ -63,11 +63,11 @@ def write_matrix(path: Path, M: np.ndarray) -> None:
 
 @pytest.fixture
 def make_tum(tmp_path: Path) -> Callable[..., Path]:
-    """Factory: a TUM folder of n frames written by write_sequence (30 Hz, ground truth unless poses=False)."""
+    """Factory: a TUM folder of n frames written by write_sequence (``fps`` Hz, ground truth unless poses=False)."""
 
-    def make(name: str = "tum", n: int = 4, with_poses: bool = True) -> Path:
+    def make(name: str = "tum", n: int = 4, with_poses: bool = True, fps: float = 30.0) -> Path:
         folder = tmp_path / name
-        times = 1000.0 + np.arange(n) / 30.0
+        times = 1000.0 + np.arange(n) / fps
         write_sequence(folder, colors(n), depths_m(n), times, TINY, poses(n) if with_poses else None)
         return folder
 

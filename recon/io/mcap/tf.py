@@ -18,6 +18,7 @@ import numpy as np
 from recon.errors import InputError
 from recon.geometry import interpolate_poses, make_pose, quaternion_to_matrix
 from recon.io.mcap.messages import seconds
+from recon.io.readers.loader import sampled_at
 
 logger = logging.getLogger(__name__)
 
@@ -121,8 +122,4 @@ def _link_poses(
     )
     if len(rows) == 1 or transforms["static"][rows].all():
         return np.repeat(samples[-1:], len(timestamps), axis=0), np.ones(len(timestamps), dtype=bool)
-    valid = (timestamps >= times[0] - tolerance) & (timestamps <= times[-1] + tolerance)
-    hi = np.clip(np.searchsorted(times, timestamps), 1, len(times) - 1)
-    inside = (timestamps > times[0]) & (timestamps < times[-1])
-    valid &= ~(inside & (times[hi] - times[hi - 1] > max_gap))
-    return interpolate_poses(times, samples, timestamps), valid
+    return interpolate_poses(times, samples, timestamps), sampled_at(times, timestamps, tolerance, max_gap)

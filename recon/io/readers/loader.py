@@ -83,6 +83,25 @@ class FrameLoader:
         return color, depth
 
 
+def sampled_at(times: np.ndarray, timestamps: np.ndarray, tolerance: float, max_gap: float) -> np.ndarray:
+    """(N,) bool: the ``timestamps`` (seconds) at which a pose track sampled at ``times`` (increasing) gives a pose.
+
+    A timestamp within ``tolerance`` of a sample has one, so a keyframe-only recording whose poses were taken at its
+    own frames keeps them all, however far apart. Any other has one when it lies inside the track's span and not in
+    a gap of more than ``max_gap`` seconds between samples (interpolating across it would invent the motion).
+    """
+    times, timestamps = np.asarray(times, dtype=np.float64), np.asarray(timestamps, dtype=np.float64)
+    if len(times) == 0:
+        return np.zeros(len(timestamps), dtype=bool)
+    if len(times) == 1:
+        return np.abs(timestamps - times[0]) <= tolerance
+    hi = np.clip(np.searchsorted(times, timestamps), 1, len(times) - 1)
+    lo = hi - 1
+    nearest = np.minimum(np.abs(times[lo] - timestamps), np.abs(times[hi] - timestamps))
+    inside = (timestamps >= times[0]) & (timestamps <= times[-1])
+    return (nearest <= tolerance) | (inside & (times[hi] - times[lo] <= max_gap))
+
+
 def ground_truth_from_poses(timestamps: np.ndarray, poses: list[np.ndarray | None]) -> GroundTruth:
     """Ground truth from per-frame (4, 4) camera-to-world poses, None where a frame has none.
 

@@ -10,8 +10,9 @@ Layout (https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats)::
 Colour and depth are paired by nearest timestamp, one to one, within ``max_dt`` seconds (TUM's own
 ``associate.py`` rule: closest pairs first). The sequence has one frame per paired colour image, with the
 colour timestamp; ``frame_ids`` are the colour images' positions in rgb.txt (from 0). Ground truth is
-interpolated (linear / slerp) to the colour times; frames outside the ground-truth span (beyond
-``gt_tolerance``) or inside a gap of more than ``gt_max_gap`` seconds get none.
+interpolated (linear / slerp) to the colour times. A frame within ``gt_tolerance`` of a ground-truth sample has
+ground truth; any other frame outside the ground-truth span or inside a gap of more than ``gt_max_gap`` seconds
+between samples gets none (``recon.io.readers.loader.sampled_at``).
 
 Intrinsics, first found: the ``intrinsics`` option; ``intrinsics.txt``; the Freiburg camera named by the
 folder (``rgbd_dataset_freiburgN_*``, ``...-frN-...``) or by rgb.txt's ``# file: '...freiburgN...bag'``
@@ -39,7 +40,7 @@ from recon.io.formats.atomic import atomic_write_png, atomic_write_text
 from recon.io.formats.text import check_monotonic, read_rows, read_table
 from recon.io.readers.files import is_folder_with
 from recon.io.readers.intrinsics import PRESETS, resolve_intrinsics
-from recon.io.readers.loader import GroundTruth, folder_sequence, open_frames
+from recon.io.readers.loader import GroundTruth, folder_sequence, open_frames, sampled_at
 from recon.io.readers.options import COMMON_OPTIONS, check_options, positive_seconds, resolve_depth_scale
 from recon.types import Intrinsics, Sequence, Trajectory
 
@@ -230,12 +231,7 @@ def _ground_truth(path: Path, timestamps: np.ndarray, tolerance: float, max_gap:
     times, poses = read_groundtruth(path)
     if len(times) == 0:
         return None, None
-    keep = (timestamps >= times[0] - tolerance) & (timestamps <= times[-1] + tolerance)
-    hi = np.clip(np.searchsorted(times, timestamps), 1, max(len(times) - 1, 1))
-    if len(times) > 1:
-        inside = (timestamps > times[0]) & (timestamps < times[-1])
-        keep &= ~(inside & (times[hi] - times[hi - 1] > max_gap))
-    index = np.flatnonzero(keep)
+    index = np.flatnonzero(sampled_at(times, timestamps, tolerance, max_gap))
     if len(index) < len(timestamps):
         logger.info("%s: %d of %d frames have no ground truth", path, len(timestamps) - len(index), len(timestamps))
     if len(index) == 0:

@@ -27,8 +27,8 @@ from recon.config import ExportConfig
 from recon.evaluate import AteResult, ate, rpe, trajectory_depth_scale
 from recon.io.formats.mesh import write_mesh
 from recon.io.formats.trajectory import PoseGraph, write_g2o, write_kitti, write_log, write_tum
-from recon.stages.optimize.posegraph import information_left_to_right
 from recon.stages.export.html import write_trajectory_plot
+from recon.stages.optimize.posegraph import information_left_to_right
 from recon.types import Edge, Mesh, Sequence, Trajectory
 
 if TYPE_CHECKING:

@@ -28,8 +28,8 @@ from recon.stages.export.html import write_report_html
 if TYPE_CHECKING:
     from recon.stages.loops import LoopsResult
     from recon.stages.optimize import OptimizeResult
-    from recon.stages.register import RegisterResult
     from recon.stages.prepare import PreparedSequence
+    from recon.stages.register import RegisterResult
 
 __all__ = ["StageRun", "build_report", "write_report"]
 

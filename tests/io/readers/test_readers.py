@@ -201,6 +201,19 @@ def test_tum_ground_truth_outside_span_is_dropped(make_tum) -> None:
     assert seq.gt_pose(3) is None
 
 
+def test_tum_sparse_ground_truth_at_the_frames_own_times(make_tum) -> None:
+    """A keyframe-only recording: one pose per frame, 0.7 s apart. Every frame keeps its pose; a frame in a gap
+    between poses, near neither, gets none."""
+    folder = make_tum(name="keyframes", n=5, fps=1 / 0.7)
+    full = open_sequence(folder)
+    assert full.ground_truth_index.tolist() == [0, 1, 2, 3, 4]
+    poses = [line for line in (folder / "groundtruth.txt").read_text().splitlines() if not line.startswith("#")]
+    (folder / "groundtruth.txt").write_text("\n".join(poses[:2] + poses[3:]) + "\n")  # frame 2 now in a 1.4 s gap
+    seq = open_sequence(folder)
+    assert seq.ground_truth_index.tolist() == [0, 1, 3, 4]
+    np.testing.assert_allclose(seq.gt_pose(3), full.gt_pose(3), atol=1e-9)
+
+
 def test_tum_camera_from_rgb_header(make_tum) -> None:
     folder = make_tum(name="plain")
     (folder / "intrinsics.txt").unlink()
