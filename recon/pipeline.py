@@ -37,6 +37,7 @@ from recon.pairwise.base import PairwiseMethod
 from recon.pairwise.refined import RefinedRegistration
 from recon.rundir import RunDir, fingerprint
 from recon.stages import checkpoints, records
+from recon.stages.export.figures import report_pictures
 from recon.stages.export.files import export_results
 from recon.stages.export.report import build_report, write_report
 from recon.stages.fuse import fuse_main_segment
@@ -348,6 +349,7 @@ class _Run:
         method = f"{reg.method}+refine" if reg.refine.enabled else reg.method
         report = build_report(self.prepared, results, self.records, method, skipped, self.config.model.precision)
         images = {"Trajectory (top view)": self.rundir.path / "trajectory.png"}
-        written = write_report(self.rundir.path, report, to_yaml(self.config), images)
+        pictures = report_pictures(self.prepared, results, report)
+        written = write_report(self.rundir.path, report, to_yaml(self.config), images, pictures)
         outputs = {name: self.rundir.path / name for name in results["export"]["files"]}
         return RunResult(self.rundir.path, self.records, report, outputs | {p.name: p for p in written})

@@ -35,6 +35,10 @@ class InputConfig:
     stop: int = -1
     """First frame and one past the last frame to use; -1 = to the end."""
     step: int = 1
+    undistort: bool = False
+    """Resample frames whose intrinsics carry lens distortion onto a pinhole camera (``recon.stages.undistort``).
+    Off by default: TUM's images, the recordings that carry distortion, were registered by the OpenNI driver, and
+    undistorting them made tum-fr1-desk-9 worse (see ``pipelines/reconstruct/README.md``)."""
     color_registration: str = "auto"
     """Colour-to-depth registration (``recon.stages.colorreg``): ``auto`` (fitted on ``color_registration_frames``
     frames, applied when it lines colour edges up with depth edges clearly better than the recording as stored),

@@ -134,7 +134,23 @@ class Identity(PairwiseMethodBase):
 
 
 @dataclass
-class KeypointRansac(PairwiseMethodBase):
+class _RansacSettings(PairwiseMethodBase):
+    """What the RANSAC baselines share: Open3D's RANSAC iterations / confidence and edge-length check, the
+    inliers a pose needs, the depth a frame needs (pixels within ``depth_max`` metres), the inlier count at which
+    the confidence saturates, and the seed (None: Open3D's random one)."""
+
+    max_iterations: int = 100_000
+    ransac_confidence: float = 0.999
+    edge_length_ratio: float = 0.9
+    min_inliers: int = 8
+    min_depth_pixels: int = 1000
+    depth_max: float = 10.0
+    confidence_saturation: int = 50
+    seed: int | None = 0
+
+
+@dataclass
+class KeypointRansac(_RansacSettings):
     """2D keypoints matched by descriptor, lifted to 3D by depth, then Open3D correspondence RANSAC.
 
     detector: ``"sift"`` (L2 descriptors) or ``"orb"`` (binary, Hamming). ratio: Lowe's ratio test
@@ -148,16 +164,8 @@ class KeypointRansac(PairwiseMethodBase):
     ratio: float = 0.8
     max_features: int = 0
     max_distance: float = 0.05
-    max_iterations: int = 100_000
-    ransac_confidence: float = 0.999
-    edge_length_ratio: float = 0.9
     refit_iterations: int = 0
     min_matches: int = 10
-    min_inliers: int = 8
-    min_depth_pixels: int = 1000
-    depth_max: float = 10.0
-    confidence_saturation: int = 50
-    seed: int | None = 0
 
     def __post_init__(self) -> None:
         if self.detector == "sift":
@@ -246,7 +254,7 @@ class KeypointRansac(PairwiseMethodBase):
 
 
 @dataclass
-class FpfhRansac(PairwiseMethodBase):
+class FpfhRansac(_RansacSettings):
     """Geometry only: voxel-downsampled clouds, normals, FPFH, Open3D's feature-matching RANSAC.
 
     voxel: downsampling size, metres; normals use radius 2 x voxel, FPFH 5 x voxel, and RANSAC's
@@ -258,16 +266,8 @@ class FpfhRansac(PairwiseMethodBase):
     voxel: float = 0.05
     distance_factor: float = 1.5
     mutual_filter: bool = True
-    max_iterations: int = 100_000
-    ransac_confidence: float = 0.999
-    edge_length_ratio: float = 0.9
     depth_stride: int = 2
     min_points: int = 50
-    min_inliers: int = 8
-    min_depth_pixels: int = 1000
-    depth_max: float = 10.0
-    confidence_saturation: int = 50
-    seed: int | None = 0
 
     def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
         reason = _check_depth(frame_a, frame_b, self.min_depth_pixels, self.depth_max)

@@ -2,8 +2,9 @@
 
 ``prepare_sequence`` opens the input with the ``input`` config section applied: frame selection
 (``input.start/stop/step``), a depth cut-off (``input.depth_max``: farther depth becomes invalid), frames whose
-timestamp does not increase dropped (and reported), and colour resampled onto the depth pixels
-(``input.color_registration``, fitted by ``recon.stages.colorreg``). The result is a lazy ``Sequence`` view:
+timestamp does not increase dropped (and reported), lens distortion removed (``input.undistort``,
+``recon.stages.undistort``), and colour resampled onto the depth pixels (``input.color_registration``, fitted by
+``recon.stages.colorreg``). The result is a lazy ``Sequence`` view:
 frames decode when a stage loads them. ``sequence_fingerprint`` identifies the prepared input for the run
 directory's cache.
 """
@@ -24,6 +25,7 @@ from recon.errors import ConfigError, ReconError
 from recon.io import open_sequence
 from recon.rundir import fingerprint
 from recon.stages.colorreg import ColorRegistration, estimate_color_registration, register_color
+from recon.stages.undistort import undistort_sequence, undistortion
 from recon.types import Sequence
 
 __all__ = ["PreparedSequence", "apply_color_registration", "prepare_sequence", "sequence_fingerprint"]
@@ -37,11 +39,13 @@ class PreparedSequence:
 
     failures: report entries (frames dropped for repeated timestamps). color_registration: the fitted
     ``recon.stages.colorreg`` estimate (``as_dict``; given numbers: ``{"given": True, ...}``), or None when off.
+    undistortion: the recorded distortion and the pinhole intrinsics the frames were resampled to, or None.
     """
 
     sequence: Sequence
     failures: list[dict[str, Any]]
     color_registration: dict[str, Any] | None
+    undistortion: dict[str, Any] | None = None
 
 
 def prepare_sequence(source: str | os.PathLike | Sequence, config: Config) -> PreparedSequence:
@@ -76,8 +80,13 @@ def prepare_sequence(source: str | os.PathLike | Sequence, config: Config) -> Pr
     sequence, failures = _drop_repeated_timestamps(sequence)
     if len(sequence) < 2:
         raise ReconError(f"{name}: {len(sequence)} frame; a reconstruction needs at least 2 frames")
+    resampling = undistortion(sequence.intrinsics) if cfg.undistort else None
+    if resampling is not None:
+        logger.info("%s: undistorting %s onto a pinhole camera", name, sequence.intrinsics.distortion)
+        recorded, sequence = sequence.intrinsics, undistort_sequence(sequence, resampling)
     sequence, record = apply_color_registration(sequence, cfg)
-    return PreparedSequence(sequence, failures, record)
+    undistorted = resampling.as_dict(recorded) if resampling is not None else None
+    return PreparedSequence(sequence, failures, record, undistorted)
 
 
 def apply_color_registration(sequence: Sequence, cfg: InputConfig) -> tuple[Sequence, dict[str, Any] | None]:

@@ -1,16 +1,18 @@
-"""The run report's pictures: a trajectory plot (PNG) and a one-page HTML report, both written atomically.
+"""The run report's page and trajectory plot, both written atomically.
 
 - ``write_trajectory_plot``: a top view of the estimated trajectory (the two world axes of largest spread),
   coloured by per-pose ATE error when the ground truth is given, the ground truth as a grey line.
-- ``write_report_html``: one self-contained HTML page (inline CSS, images embedded as base64 data URIs, no
-  scripts, nothing fetched) rendering a report ``dict``; every text from the report is HTML-escaped.
+- ``write_report_html``: one self-contained HTML page (inline CSS, images embedded as base64 data URIs,
+  nothing fetched; a link to report.json beside it) rendering a report ``dict``; every text from the report
+  is HTML-escaped. A small inline script marks ``<body>`` once the page has loaded (``data-loaded``,
+  ``data-images``: how many images, ``data-broken``: the captions of those that did not decode,
+  ``data-error``: a script error), for a headless browser to check.
 
-The report dict is free-form; these keys, when present, get their own section, in this order:
-``title`` (str), ``summary`` (flat dict: sequence, frames, keyframes, edges, ...), ``timings`` (stage ->
-seconds), ``metrics`` (e.g. ``{"ate": {...}, "rpe": {...}}``), ``depth_check`` (flat dict, e.g.
-``recon.stages.export.files.depth_check``), ``loops`` (list of dicts, one per verified
-candidate, with ``accepted``: the kept/rejected table, e.g. ``recon.stages.loops.LoopEdge.summary()``) and
-``failures`` (list of str or dicts). Every other key is rendered generically after them.
+The page reads, from the top: the verdict and the key figures (``recon.stages.export.verdict``), the mesh
+views and the plots (``Picture``s from ``recon.stages.export.figures``), the loop-closure table (``loops``:
+one dict per verified candidate, with ``accepted``), the ``failures`` (list of str or dicts), then every
+section of the report as tables, folded (``summary``, ``timings``, ``metrics``, ``depth_check`` first, then
+the other keys).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import math
 import os
 from collections.abc import Mapping
 from collections.abc import Sequence as SequenceABC
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +32,11 @@ import numpy as np
 
 from recon.geometry import transform_points
 from recon.io.formats.atomic import atomic_path, atomic_write_text
+from recon.stages.export.verdict import key_figures, verdict
+from recon.stages.export.views import MESH_NOTE
 from recon.types import Trajectory
 
-__all__ = ["render_report_html", "write_report_html", "write_trajectory_plot"]
+__all__ = ["Picture", "render_report_html", "write_report_html", "write_trajectory_plot"]
 
 logger = logging.getLogger(__name__)
 
@@ -148,61 +153,174 @@ def _draw_loops(ax: Any, est: np.ndarray, loops: SequenceABC[tuple[int, int]], a
 
 # ----------------------------------------------------------------------------------------------------- HTML
 
+
+@dataclass(frozen=True)
+class Picture:
+    """An image for the page: ``caption``, the encoded ``data`` (``mime``), and ``note``: how to read it."""
+
+    caption: str
+    data: bytes
+    note: str = ""
+    mime: str = "image/png"
+
+
 _CSS = """
-body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2em auto; max-width: 72em;
-       padding: 0 1em; color: #222; }
-h1 { font-size: 1.6em; } h2 { font-size: 1.25em; margin-top: 1.6em; border-bottom: 1px solid #ddd; }
+body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 2em auto; max-width: 84em;
+       padding: 0 1em; color: #222; line-height: 1.4; }
+h1 { font-size: 1.6em; margin-bottom: 0.2em; } .sub { color: #666; margin-top: 0; }
+h2 { font-size: 1.25em; margin-top: 1.6em; border-bottom: 1px solid #ddd; }
+.verdict { padding: 0.8em 1.1em; border-radius: 6px; border-left: 8px solid; margin: 1em 0; }
+.verdict.good { background: #eef8ee; border-color: #2e9b45; } .verdict.caution { background: #fff7e6;
+  border-color: #e69a00; } .verdict.bad { background: #fbeeee; border-color: #c9302c; }
+.verdict strong { font-size: 1.2em; } .verdict ul { margin: 0.4em 0 0; padding-left: 1.3em; }
+.verdict li.ok { color: #3a6b45; }
 table { border-collapse: collapse; margin: 0.5em 0 1em; font-size: 0.92em; }
 th, td { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: left; vertical-align: top; }
 th { background: #f3f3f3; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
+table.figures th { background: none; font-weight: 600; width: 20em; } table.figures td { min-width: 24em; }
 tr.kept td { background: #eef8ee; } tr.rejected td { background: #fbeeee; }
-figure { display: inline-block; margin: 0.5em 1em 1em 0; } figcaption { font-size: 0.9em; color: #555; }
+.grid { display: flex; flex-wrap: wrap; gap: 1em; }
+figure { margin: 0.5em 0 1em; flex: 1 1 30em; max-width: 52em; }
+figcaption { font-size: 0.9em; color: #444; } figcaption b { color: #222; }
 img { max-width: 100%; border: 1px solid #ddd; } .muted { color: #777; }
+details { margin: 0.6em 0; } summary { cursor: pointer; font-weight: 600; }
 """
 
-_SECTIONS = (
-    ("summary", "Summary"),
+# Marks the page with what a browser found: how many images decoded, which did not, any script error.
+_CHECK_SCRIPT = """
+window.addEventListener("error", function (e) { document.body.setAttribute("data-error", String(e.message)); });
+window.addEventListener("load", function () {
+  var images = Array.prototype.slice.call(document.images);
+  var broken = images.filter(function (i) { return !(i.complete && i.naturalWidth > 0); });
+  document.body.setAttribute("data-images", String(images.length));
+  document.body.setAttribute("data-broken", broken.map(function (i) { return i.alt; }).join("|"));
+  document.body.setAttribute("data-loaded", "yes");
+});
+"""
+
+_DETAILS = (
+    ("summary", "Summary (raw counts)"),
     ("timings", "Stage timings (s)"),
     ("metrics", "Accuracy against ground truth"),
     ("depth_check", "Depth check: the scale of the translations the depth agrees with (1: metric)"),
-    ("loops", "Loop closures"),
-    ("failures", "Failures"),
 )
+_SHOWN = {"title", "loops", "failures", *dict(_DETAILS)}
 
 
 def write_report_html(
-    path: str | os.PathLike, report: Mapping[str, Any], images: Mapping[str, str | os.PathLike] | None = None
+    path: str | os.PathLike,
+    report: Mapping[str, Any],
+    images: Mapping[str, str | os.PathLike] | None = None,
+    *,
+    views: SequenceABC[Picture] = (),
+    plots: SequenceABC[Picture] = (),
+    json_name: str = "report.json",
 ) -> Path:
     """Write ``report`` (see the module docstring) as one self-contained HTML page at ``path``, atomically.
 
-    images: caption -> image file (PNG, JPEG or SVG), embedded as base64 data URIs in the given order; a
-    missing file is noted on the page instead. Returns the path.
+    images: caption -> image file (PNG, JPEG or SVG), shown first among the plots; a missing file is noted on
+    the page instead. views: the mesh's pictures; plots: the other plots (``recon.stages.export.figures``).
+    Every image is embedded as a base64 data URI. json_name: the report's JSON beside the page (linked).
+    Returns the path.
     """
-    atomic_write_text(path, render_report_html(report, images or {}))
+    atomic_write_text(path, render_report_html(report, images or {}, views=views, plots=plots, json_name=json_name))
     return Path(path)
 
 
-def render_report_html(report: Mapping[str, Any], images: Mapping[str, str | os.PathLike]) -> str:
+def render_report_html(
+    report: Mapping[str, Any],
+    images: Mapping[str, str | os.PathLike],
+    *,
+    views: SequenceABC[Picture] = (),
+    plots: SequenceABC[Picture] = (),
+    json_name: str = "report.json",
+) -> str:
     """The HTML text of ``write_report_html``."""
     title = str(report.get("title") or "recon report")
-    body = [f"<h1>{_esc(title)}</h1>"]
-    for key, heading in _SECTIONS:
-        if key in report:
-            body.append(f"<h2>{_esc(heading)}</h2>")
-            body.append(_render_loops(report[key]) if key == "loops" else _render_value(report[key]))
-    if images:
+    body = [f"<h1>{_esc(title)}</h1>", _render_subtitle(report.get("summary", {})), _render_verdict(report)]
+    body.append("<h2>Key figures</h2>")
+    body.append(_render_figures(key_figures(report)))
+    if views:
+        body.append("<h2>The mesh</h2>")
+        body.append(f'<p class="muted">{_esc(MESH_NOTE)}</p>')
+        body.append('<div class="grid">' + "".join(_render_picture(p) for p in views) + "</div>")
+    files = [_file_picture(caption, Path(file)) for caption, file in images.items()]
+    if files or plots:
         body.append("<h2>Plots</h2>")
-        body.extend(_render_image(caption, Path(file)) for caption, file in images.items())
-    for key, value in report.items():
-        if key != "title" and key not in dict(_SECTIONS):
-            body.append(f"<h2>{_esc(key)}</h2>")
-            body.append(_render_value(value))
+        body.append('<div class="grid">' + "".join(files) + "".join(_render_picture(p) for p in plots) + "</div>")
+    if "loops" in report:
+        body.append("<h2>Loop closures</h2>")
+        body.append(_render_loops(report["loops"]))
+    if "failures" in report:
+        body.append("<h2>Failures</h2>")
+        body.append(_render_value(report["failures"]))
+    body.append("<h2>All numbers</h2>")
+    body.append(
+        f'<p>Every number of the run is in <a href="{_esc(json_name)}">{_esc(json_name)}</a>, beside this page; '
+        "the sections below show them as tables.</p>"
+    )
+    sections = [(key, heading) for key, heading in _DETAILS if key in report]
+    sections += [(key, key) for key in report if key not in _SHOWN]
+    body.extend(
+        f"<details><summary>{_esc(heading)}</summary>{_render_value(report[key])}</details>"
+        for key, heading in sections
+    )
     return (
         '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">\n'
         f"<title>{_esc(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n"
         + "\n".join(body)
-        + "\n</body>\n</html>\n"
+        + f"\n<script>{_CHECK_SCRIPT}</script>\n</body>\n</html>\n"
     )
+
+
+def _render_subtitle(summary: Mapping[str, Any]) -> str:
+    parts = [str(summary[k]) for k in ("sequence", "format", "source") if summary.get(k)]
+    return f'<p class="sub">{_esc(" · ".join(parts))}</p>' if parts else ""
+
+
+def _render_verdict(report: Mapping[str, Any]) -> str:
+    """The verdict box: the headline, then the problems (worst first) and the checks that passed."""
+    v = verdict(report)
+    if v.problems:
+        lead = "; ".join(v.problems)
+        lead = lead[0].upper() + lead[1:] + "."
+    else:
+        lead = "Every check this run can make passed."
+    items = "".join(f'<li class="ok">{_esc(c[0].upper() + c[1:])}.</li>' for c in v.checks)
+    return (
+        f'<div class="verdict {_esc(v.level)}"><strong>{_esc(v.headline)}.</strong> {_esc(lead)}'
+        + (f"<ul>{items}</ul>" if items else "")
+        + "</div>"
+    )
+
+
+def _render_figures(rows: list[tuple[str, str]]) -> str:
+    return (
+        '<table class="figures">'
+        + "".join(f"<tr><th>{_esc(k)}</th><td>{_esc(v)}</td></tr>" for k, v in rows)
+        + "</table>"
+    )
+
+
+def _render_picture(picture: Picture) -> str:
+    data = base64.b64encode(picture.data).decode("ascii")
+    note = f"<br>{_esc(picture.note)}" if picture.note else ""
+    return (
+        f'<figure><img src="data:{_esc(picture.mime)};base64,{data}" alt="{_esc(picture.caption)}">'
+        f"<figcaption><b>{_esc(picture.caption)}</b>{note}</figcaption></figure>"
+    )
+
+
+def _file_picture(caption: str, file: Path) -> str:
+    """A figure of an image file (or a note when the file cannot be read)."""
+    mime = _IMAGE_TYPES.get(file.suffix.lower(), "application/octet-stream")
+    try:
+        data = file.read_bytes()
+    except OSError as exc:
+        logger.warning("report image %s not embedded: %s", file, exc)
+        return f'<p class="muted">{_esc(caption)}: image not available ({_esc(file.name)})</p>'
+    return _render_picture(Picture(caption, data, mime=mime))
 
 
 def _esc(value: Any) -> str:
@@ -276,17 +394,3 @@ def _render_loops(loops: Any) -> str:
     rows = kept + rejected
     classes = ["kept"] * len(kept) + ["rejected"] * len(rejected)
     return f"<p>{len(kept)} kept, {len(rejected)} rejected of {len(items)} candidates.</p>" + _table(rows, classes)
-
-
-def _render_image(caption: str, file: Path) -> str:
-    """A figure with the image embedded as a data URI (or a note when the file cannot be read)."""
-    mime = _IMAGE_TYPES.get(file.suffix.lower(), "application/octet-stream")
-    try:
-        data = base64.b64encode(file.read_bytes()).decode("ascii")
-    except OSError as exc:
-        logger.warning("report image %s not embedded: %s", file, exc)
-        return f'<p class="muted">{_esc(caption)}: image not available ({_esc(file.name)})</p>'
-    return (
-        f'<figure><img src="data:{mime};base64,{data}" alt="{_esc(caption)}">'
-        f"<figcaption>{_esc(caption)}</figcaption></figure>"
-    )

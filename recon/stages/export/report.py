@@ -5,7 +5,8 @@ report.json is the same for the same stage results, except its ``invocation`` se
 were cached this time, peak memory, the machine). Sections: ``summary`` (counts of frames, keyframes, edges,
 loops, mesh size, throughput), ``timings`` (compute seconds per stage), ``metrics`` and ``depth_check`` (the
 export stage's), ``loops`` (one row per loop candidate), ``failures``, ``color_registration``, ``segments``,
-``edges`` (per edge kind), ``train``.
+``edges`` (per edge kind), ``train``. report.html shows them, with the mesh views and plots of
+``recon.stages.export.figures`` (``write_report``'s ``pictures``).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 from recon.io.formats.atomic import atomic_write_text
 from recon.io.formats.json import write_json
 from recon.model.precision import precision_report
-from recon.stages.export.html import write_report_html
+from recon.stages.export.html import Picture, write_report_html
 
 if TYPE_CHECKING:
     from recon.stages.loops import LoopsResult
@@ -101,6 +102,7 @@ def build_report(
         "loops": loop_rows,
         "failures": prepared.failures + register.failures + _fuse_failures(fuse_stats, register.failures),
         "color_registration": prepared.color_registration,
+        "undistortion": prepared.undistortion,
         "segments": optimized.segments,
         "edges": _edge_summary(register),
         "train": _train_report(results.get("train"), train_skipped),
@@ -112,12 +114,24 @@ def build_report(
     }
 
 
-def write_report(out_dir: Path, report: dict[str, Any], config_yaml: str, images: dict[str, Path]) -> list[Path]:
-    """config.yaml (the resolved configuration), report.json and report.html (images embedded) in ``out_dir``."""
+def write_report(
+    out_dir: Path,
+    report: dict[str, Any],
+    config_yaml: str,
+    images: dict[str, Path],
+    pictures: tuple[SequenceABC[Picture], SequenceABC[Picture]] = ((), ()),
+) -> list[Path]:
+    """config.yaml (the resolved configuration), report.json and report.html in ``out_dir``.
+
+    images: caption -> image file shown among the plots (when it exists); pictures: the page's mesh views
+    and plots (``recon.stages.export.figures.report_pictures``). Every image is embedded in the page.
+    """
     config_path = out_dir / "config.yaml"
     atomic_write_text(config_path, config_yaml)
     json_path = write_json(out_dir / "report.json", report)
-    html_path = write_report_html(out_dir / "report.html", report, {k: v for k, v in images.items() if v.is_file()})
+    views, plots = pictures
+    files = {k: v for k, v in images.items() if v.is_file()}
+    html_path = write_report_html(out_dir / "report.html", report, files, views=views, plots=plots)
     return [config_path, json_path, html_path]
 
 

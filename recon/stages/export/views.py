@@ -19,13 +19,19 @@ import numpy as np
 
 from recon.types import Mesh
 
-__all__ = ["VIEWS", "MeshView", "ViewFrame", "encode_png", "render_view", "render_views"]
+__all__ = ["MESH_NOTE", "VIEWS", "MeshView", "ViewFrame", "encode_png", "render_view", "render_views"]
 
 logger = logging.getLogger(__name__)
 
 _MISS = np.uint32(0xFFFFFFFF)  # RaycastingScene's INVALID_ID
-_BACKGROUND = np.array([1.0, 1.0, 1.0])
+_BACKGROUND = np.array([1.0, 1.0, 1.0], dtype=np.float32)
 _BACKFACE_PASSES = 3
+
+MESH_NOTE = (
+    "The fused mesh (mesh.ply), rendered on the CPU. Where we would look at the back of a surface (a near wall "
+    "seen from outside the room) we look through it, so rooms appear cut away."
+)
+"""What the report page says above the views."""
 
 
 @dataclass(frozen=True)
@@ -131,16 +137,17 @@ def encode_png(image: np.ndarray) -> bytes:
 def _ray_origins(
     points: np.ndarray, d: np.ndarray, right: np.ndarray, image_up: np.ndarray, width: int, height: int
 ) -> np.ndarray:
-    """(height * width, 3) ray origins, row-major from the top-left, on a plane in front of ``points`` (M, 3)
-    perpendicular to ``d``, spaced so that the points' central 99.6% (with a margin) fills the image."""
+    """(height * width, 3) float32 ray origins, row-major from the top-left, on a plane in front of ``points``
+    (M, 3) perpendicular to ``d``, spaced so that the points' central 99.6% (with a margin) fills the image."""
     u, v, depth = points @ right, points @ image_up, points @ d
     (u0, u1), (v0, v1) = np.percentile(u, [0.2, 99.8]), np.percentile(v, [0.2, 99.8])
     pitch = 1.06 * max((u1 - u0) / width, (v1 - v0) / height, 1e-9)  # metres per pixel
     cols = (np.arange(width) - (width - 1) / 2.0) * pitch + (u0 + u1) / 2.0
     rows = ((height - 1) / 2.0 - np.arange(height)) * pitch + (v0 + v1) / 2.0
-    start = depth.min() - 1.0
-    grid_u, grid_v = np.meshgrid(cols, rows)
-    return grid_u.reshape(-1, 1) * right + grid_v.reshape(-1, 1) * image_up + start * d
+    corner = (depth.min() - 1.0) * d
+    row_start = (rows[:, None] * image_up + corner).astype(np.float32)  # (height, 3)
+    col_step = (cols[:, None] * right).astype(np.float32)  # (width, 3)
+    return (row_start[:, None, :] + col_step[None, :, :]).reshape(-1, 3)
 
 
 class _Scene:
@@ -152,10 +159,10 @@ class _Scene:
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
         triangles = np.asarray(mesh.triangles, dtype=np.int64)
         self.triangles = triangles
-        self.colors = None if mesh.colors is None else np.asarray(mesh.colors, dtype=np.float64)
+        self.colors = None if mesh.colors is None else np.asarray(mesh.colors, dtype=np.float32)
         a, b, c = (vertices[triangles[:, k]] for k in range(3))
         normals = np.cross(b - a, c - a)
-        self.normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
+        self.normals = (normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)).astype(np.float32)
         # Framing from a sample of the vertices: enough for percentiles, cheap for millions of them.
         step = max(1, len(vertices) // 200_000)
         self.frame_points = vertices[::step]
@@ -166,49 +173,52 @@ class _Scene:
         self._o3d = o3d
 
     def _first_front_hits(self, origins: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per ray, the first front-facing triangle hit (-1: none) and its barycentric (u, v), (R, 2)."""
+        """Per ray from ``origins`` (R, 3) float32 along ``d``: the first front-facing triangle hit (-1: none)
+        and its barycentric (u, v), (R, 2) float32."""
         n = len(origins)
-        prim, uv = np.full(n, -1, dtype=np.int64), np.zeros((n, 2))
+        prim, uv = np.full(n, -1, dtype=np.int64), np.zeros((n, 2), dtype=np.float32)
         todo, start = np.arange(n), origins
         eps = 1e-5 * max(float(np.ptp(self.frame_points, axis=0).max()), 1e-3)
         for _ in range(_BACKFACE_PASSES + 1):
-            rays = np.concatenate([start, np.broadcast_to(d, start.shape)], axis=1).astype(np.float32)
+            rays = np.empty((len(start), 6), dtype=np.float32)
+            rays[:, :3], rays[:, 3:] = start, d
             hits = self._rays.cast_rays(self._o3d.core.Tensor(rays))
-            ids = hits["primitive_ids"].numpy()
-            hit = ids != _MISS
-            ids64 = ids.astype(np.int64)
-            front = hit.copy()
-            front[hit] = self.normals[ids64[hit]] @ d < 0.0
-            prim[todo[front]] = ids64[front]
+            ids = hits["primitive_ids"].numpy().astype(np.int64)
+            hit = np.flatnonzero(ids != _MISS)
+            facing = self.normals[ids[hit]] @ d.astype(np.float32)
+            front, back = hit[facing < 0.0], hit[facing >= 0.0]
+            prim[todo[front]] = ids[front]
             uv[todo[front]] = hits["primitive_uvs"].numpy()[front]
-            back = hit & ~front
-            if not back.any():
+            if not len(back):
                 break
-            t = hits["t_hit"].numpy()[back].astype(np.float64)
-            start = start[back] + (t + eps)[:, None] * d
+            t = hits["t_hit"].numpy()[back]
+            start = start[back] + ((t + eps)[:, None] * d).astype(np.float32)
             todo = todo[back]
         return prim, uv
 
     def shade(
         self, origins: np.ndarray, d: np.ndarray, shading: str, right: np.ndarray, image_up: np.ndarray
     ) -> np.ndarray:
-        """(R, 3) RGB in [0, 1] along the rays from ``origins`` (R, 3) in direction ``d`` (3,)."""
+        """(R, 3) float32 RGB in [0, 1] along the rays from ``origins`` (R, 3) in direction ``d`` (3,)."""
         prim, uv = self._first_front_hits(origins, d)
-        out = np.broadcast_to(_BACKGROUND, (len(origins), 3)).copy()
-        hit = prim >= 0
-        if not hit.any():
+        out = np.empty((len(origins), 3), dtype=np.float32)
+        out[:] = _BACKGROUND
+        hit = np.flatnonzero(prim >= 0)
+        if not len(hit):
             return out
-        faces, normals = prim[hit], self.normals[prim[hit]]
-        light = _unit(-d + 0.5 * image_up - 0.35 * right)  # from over the viewer's left shoulder
+        faces = prim[hit]
+        normals = self.normals[faces]
+        light = _unit(-d + 0.5 * image_up - 0.35 * right).astype(np.float32)  # over the viewer's left shoulder
         lambert = np.clip(normals @ light, 0.0, 1.0)
-        facing = np.clip(-(normals @ d), 0.0, 1.0)
+        facing = np.clip(-(normals @ d.astype(np.float32)), 0.0, 1.0)
         if shading == "normals" or self.colors is None:
-            grey = 0.18 + 0.62 * lambert + 0.2 * facing
-            out[hit] = np.clip(grey, 0.0, 1.0)[:, None] * np.array([0.86, 0.86, 0.84])
+            grey = np.clip(0.18 + 0.62 * lambert + 0.2 * facing, 0.0, 1.0)
+            out[hit] = grey[:, None] * np.array([0.86, 0.86, 0.84], dtype=np.float32)
             return out
-        w = np.concatenate([1.0 - uv[hit].sum(axis=1, keepdims=True), uv[hit]], axis=1)  # (H, 3) barycentric
-        corners = self.colors[self.triangles[faces]]  # (H, 3 corners, 3 channels)
-        albedo = np.einsum("hc,hck->hk", w, corners)
+        u, v = uv[hit, 0:1], uv[hit, 1:2]
+        corners = self.triangles[faces]
+        albedo = (1.0 - u - v) * self.colors[corners[:, 0]] + u * self.colors[corners[:, 1]]
+        albedo += v * self.colors[corners[:, 2]]
         out[hit] = np.clip(albedo * (0.62 + 0.28 * lambert + 0.1 * facing)[:, None], 0.0, 1.0)
         return out
 
