@@ -1,0 +1,47 @@
+"""The trust section: silent on a run that measured itself well, one plain reason per failed signal otherwise."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+
+from recon.stages.export.trust import assess_trust
+
+
+def _report(keyframes: int = 25, bridges: int = 0, failed: int = 0, segments: int = 1, **extra: Any) -> dict:
+    registered = keyframes - segments - bridges
+    summary = {"frames": 120, "frames_reconstructed": extra.pop("reconstructed", 120), "keyframes": keyframes}
+    summary |= {"segments": segments, "edges_bridge": bridges}
+    return {
+        "summary": summary,
+        "edges": {"odometry": {"count": registered, "failed": failed}},
+        "depth_check": {"estimate_scale": extra.pop("scale", 1.0)},
+    }
+
+
+def test_a_good_run_is_trusted() -> None:
+    trust = assess_trust(_report())
+    assert trust["trusted"] and trust["reasons"] == []
+    assert trust["bridged_share"] == 0.0 and trust["check_pass_rate"] == 1.0 and trust["depth_scale"] == 1.0
+
+
+@pytest.mark.parametrize(
+    ("report", "words"),
+    [
+        (_report(keyframes=13, bridges=4, failed=4), "4 of 12 consecutive keyframe pairs"),  # keyframe-only capture
+        (_report(keyframes=25, failed=6), "passed the geometric check"),
+        (_report(segments=2), "tracking was lost"),
+        (_report(reconstructed=60), "50% of the frames"),
+        (_report(scale=1.4), "1.40x its true size"),
+    ],
+)
+def test_each_failed_signal_is_named(report: dict, words: str) -> None:
+    trust = assess_trust(report)
+    assert not trust["trusted"]
+    assert any(words in reason for reason in trust["reasons"]), trust["reasons"]
+
+
+def test_a_short_clip_without_pairs_or_depth_check_is_not_flagged() -> None:
+    report = {"summary": {"frames": 2, "frames_reconstructed": 2, "keyframes": 1, "segments": 1}}
+    assert assess_trust(report)["trusted"]
