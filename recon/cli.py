@@ -16,6 +16,7 @@ from rich.progress import MofNCompleteColumn, Progress
 from rich.table import Table
 
 from recon.errors import ReconError
+from recon.logs import Terminal, capture_native_output, configure_logging
 
 console = Console()
 err_console = Console(stderr=True)
@@ -23,29 +24,51 @@ logger = logging.getLogger(__name__)
 
 Command = Callable[[argparse.Namespace], int]
 
+# Rich's live display would take over sys.stdout / sys.stderr, and Open3D's lines (printed through Python's
+# print) would reach the terminal past recon.logs' capture of file descriptors 1 and 2.
+_NO_REDIRECT = {"redirect_stdout": False, "redirect_stderr": False}
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
-    )
+    configure_logging(args.verbose)
     if not hasattr(args, "func"):
         parser.print_help()
         return 1
+    # Open3D's C++ log lines are taken off the console (into the run's recon.log); see recon.logs.
+    with capture_native_output() as terminal, _on_terminal(terminal):
+        try:
+            return int(args.func(args) or 0)
+        except ReconError as exc:
+            err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
+            return exc.exit_code
+        except KeyboardInterrupt:
+            err_console.print("interrupted")
+            return 130
+
+
+@contextlib.contextmanager
+def _on_terminal(terminal: Terminal) -> Iterator[None]:
+    """Point the rich consoles at the real terminal while file descriptors 1 and 2 are captured, so that
+    progress bars still see a terminal; where the output is not a terminal they keep Python's streams."""
+    moved = []
+    for rich_console, stream in ((console, terminal.stdout), (err_console, terminal.stderr)):
+        if stream is not None and stream.isatty():
+            rich_console.file = stream
+            moved.append(rich_console)
     try:
-        return int(args.func(args) or 0)
-    except ReconError as exc:
-        err_console.print(f"[red]error:[/red] {exc}", highlight=False, soft_wrap=True)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        err_console.print("interrupted")
-        return 130
+        yield
+    finally:
+        for rich_console in moved:
+            rich_console.file = None  # type: ignore[assignment]  # rich: back to sys.stdout / sys.stderr
 
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="recon", description="Offline RGB-D reconstruction (UnsupervisedR&R).")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "-v", "--verbose", action="store_true", help="debug logging, and every library's log lines on the console"
+    )
     sub = parser.add_subparsers(metavar="COMMAND")
 
     p = sub.add_parser("run", help="reconstruct a sequence: trajectory, mesh and report into a run directory")
@@ -184,7 +207,7 @@ def _print_table(title: str, rows: list[tuple[str, Any]]) -> None:
 def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
     """A rich progress bar; yields the ``progress(done, total)`` callback the stages accept."""
     columns = (*Progress.get_default_columns(), MofNCompleteColumn())
-    with Progress(*columns, console=err_console, transient=True) as bar:
+    with Progress(*columns, console=err_console, transient=True, **_NO_REDIRECT) as bar:
         task = bar.add_task(label, total=None)
 
         def update(done: int, total: int) -> None:
@@ -197,7 +220,7 @@ def _progress(label: str) -> Iterator[Callable[[int, int], None]]:
 def _stage_progress() -> Iterator[Callable[[str, int, int], None]]:
     """One progress bar per pipeline stage; yields the pipeline's ``progress(stage, done, total)``."""
     columns = (*Progress.get_default_columns(), MofNCompleteColumn())
-    with Progress(*columns, console=err_console, transient=True) as bar:
+    with Progress(*columns, console=err_console, transient=True, **_NO_REDIRECT) as bar:
         tasks: dict[str, Any] = {}
 
         def update(stage: str, done: int, total: int) -> None:
@@ -228,6 +251,9 @@ def _print_run_summary(result: Any) -> None:  # recon.pipeline.RunResult
         console.print(f"  {stage.name:<9} {stage.status:<7} {stage.wall_seconds:7.1f} s", highlight=False)
     if result.ate_rmse_m is not None:
         console.print(f"ATE RMSE: {result.ate_rmse_m * 100:.2f} cm", highlight=False)
+    trust = result.report.get("trust", {})
+    if trust and not trust.get("trusted", True):
+        logger.warning("this reconstruction may be wrong: %s (report.html says more)", "; ".join(trust["reasons"]))
     for name in ("mesh.ply", "trajectory.tum", "report.html"):
         if name in result.outputs:
             console.print(f"{name}: {result.outputs[name]}", highlight=False)

@@ -33,6 +33,7 @@ from typing import Any
 from recon.config import Config, config_dict, to_yaml
 from recon.errors import ConfigError, ReconError
 from recon.framecache import FrameCache
+from recon.logs import LOG_NAME, run_log
 from recon.pairwise.base import PairwiseMethod
 from recon.pairwise.refined import RefinedRegistration
 from recon.rundir import RunDir, fingerprint
@@ -108,7 +109,7 @@ def run_pipeline(
     if force is not None and force not in STAGES:
         raise ConfigError(f"--force {force}: not a stage (stages: {', '.join(STAGES)})")
     prepared = prepare_sequence(sequence, config)
-    with RunDir(out_dir) as rundir:
+    with RunDir(out_dir) as rundir, run_log(rundir.path / LOG_NAME):  # RUN_DIR/recon.log: every log record
         return _Run(rundir, prepared, config, force, progress).run()
 
 

@@ -15,6 +15,16 @@ if ! ldconfig -p 2>/dev/null | grep -q "libusb-1.0.so.0"; then
     fi
 fi
 
+# The tests open the demo's report.html in headless Chromium (tests/stages/export/test_browser.py).
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
+    if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null; then
+        echo "installing chromium (the tests' headless browser)"
+        apt-get install -y -q chromium >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q chromium >/dev/null; }
+    else
+        echo "warning: no chromium: the report's browser test will fail; install it: sudo apt-get install chromium" >&2
+    fi
+fi
+
 if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi

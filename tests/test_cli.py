@@ -3,6 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
+import pty
+import select
+import subprocess
+import sys
+import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +18,7 @@ import pytest
 from recon.cli import main
 from recon.geometry import make_pose, so3_exp
 from recon.io.formats.trajectory import write_tum
+from recon.synthetic import SyntheticConfig, write_synthetic
 from recon.types import Trajectory
 
 
@@ -240,3 +248,91 @@ def test_eval_with_the_sequence_reports_each_trajectorys_depth_scale(capsys, sha
     assert result["est_depth_scale"] == pytest.approx(0.8, abs=0.03)
     code, _, err = run(capsys, *args, "--depth-gap", "20")
     assert code == 2 and "no frame pairs 20 apart" in err
+
+
+# ------------------------------------------------------------------------------------------- the console
+
+NOISY_RUN = textwrap.dedent(
+    """
+    import logging, sys
+    import open3d as o3d
+    import recon.pipeline
+
+    write_report = recon.pipeline.write_report
+
+    def noisy_write_report(*args, **kwargs):  # every invocation writes the report: chatter there each time
+        o3d.io.read_point_cloud("/nonexistent/cloud.ply")  # Open3D's C++ logger: [Open3D WARNING] ...
+        logging.getLogger("somelib").warning("another library's warning")
+        logging.getLogger("recon.example").warning("recon's own warning")
+        return write_report(*args, **kwargs)
+
+    recon.pipeline.write_report = noisy_write_report
+    from recon.cli import main
+
+    sys.exit(main(sys.argv[1:]))
+    """
+)
+
+
+def run_in_terminal(argv: list[str], timeout: float = 300.0) -> tuple[int, str]:
+    """Run ``argv`` with a pseudo-terminal as its stdout and stderr (as a user's shell does); returns the exit
+    status and everything it printed."""
+    main_fd, child_fd = pty.openpty()
+    child = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=child_fd, stderr=child_fd, close_fds=True)
+    os.close(child_fd)
+    chunks = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([main_fd], [], [], 1.0)
+        if not ready:
+            if child.poll() is not None:
+                break
+            continue
+        try:
+            data = os.read(main_fd, 65536)
+        except OSError:  # EIO: the child closed the terminal
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(main_fd)
+    code = child.wait(timeout=max(1.0, deadline - time.monotonic()))
+    return code, b"".join(chunks).decode("utf-8", "replace")
+
+
+def test_run_keeps_open3d_and_library_chatter_off_the_console(tmp_path: Path) -> None:
+    """`recon run` in a terminal: progress bars and recon's own warning on the console, Open3D's and another
+    library's lines only in RUN/recon.log; -v brings them back."""
+    sequence = write_synthetic(tmp_path / "seq", SyntheticConfig(n_frames=20, width=160, height=120))
+    out = tmp_path / "run"
+    argv = [sys.executable, "-c", NOISY_RUN, "run", str(sequence), "--out", str(out)]
+    argv += ["--set", "train.steps=0", "--set", "register.method=sift-refit"]
+    code, console = run_in_terminal(argv)
+    assert code == 0, console
+    assert "━" in console  # rich drew its progress bars: it still saw a terminal
+    assert "recon's own warning" in console and "report.html:" in console
+    assert "Open3D" not in console and "Read PLY failed" not in console and "another library" not in console
+    log = (out / "recon.log").read_text()
+    assert "WARNING open3d: Read PLY failed: unable to open file: /nonexistent/cloud.ply" in log
+    assert "WARNING somelib: another library's warning" in log and "recon's own warning" in log
+    assert "DEBUG recon." in log  # recon's debug records too
+
+    verbose = subprocess.run([*argv[:3], "-v", *argv[3:]], capture_output=True, text=True, timeout=300, check=False)
+    assert verbose.returncode == 0, verbose.stderr
+    assert "open3d: Read PLY failed" in verbose.stderr and "another library's warning" in verbose.stderr
+    assert (out / "recon.log").read_text().count("Read PLY failed") == 2  # appended by the second invocation
+
+
+def test_an_untrusted_run_ends_with_one_warning_line(caplog: pytest.LogCaptureFixture, tmp_path: Path) -> None:
+    from recon.cli import _print_run_summary
+    from recon.pipeline import RunResult
+
+    trust = {"trusted": False, "reasons": ["4 of 12 consecutive keyframe pairs could not be registered"]}
+    with caplog.at_level("WARNING"):
+        _print_run_summary(RunResult(tmp_path, [], {"trust": trust}))
+        _print_run_summary(RunResult(tmp_path, [], {"trust": {"trusted": True, "reasons": []}}))
+    lines = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert lines == [
+        "this reconstruction may be wrong: 4 of 12 consecutive keyframe pairs could not be registered "
+        "(report.html says more)"
+    ]

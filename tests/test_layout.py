@@ -10,7 +10,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "recon"
 
 LAYERS = [
-    ("recon.errors", "recon.types"),
+    ("recon.errors", "recon.types", "recon.logs"),
     ("recon.geometry", "recon.config"),
     ("recon.io", "recon.model", "recon.rundir", "recon.describe"),
     (

@@ -123,6 +123,7 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     report = read_json(out / "report.json")
     for key in ("summary", "timings", "metrics", "loops", "failures", "segments", "edges", "train", "invocation"):
         assert key in report, key
+    assert report["trust"]["trusted"] and report["trust"]["reasons"] == []  # an exact room, registered well
     assert report["color_registration"]["applied"] is False  # rendered colour is registered to its depth
     machine = report["invocation"]["machine"]  # the CPU and the precision chosen for it
     assert machine["precision"] == "auto" and machine["cpu_model"]

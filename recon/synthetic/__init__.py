@@ -1,9 +1,10 @@
-"""Synthetic RGB-D sequences with exact ground truth: a textured room seen by a looping camera. The room and
-its ray casting are in ``scene``, the procedural textures in ``texture``, the sequence (settings, camera path,
-depth noise, rendering, surface samples, writing as a TUM folder) in ``render``. The names callers use are
-re-exported here.
+"""Synthetic RGB-D sequences with exact ground truth: a textured room seen by a looping camera, optionally with
+people and boxes walking through it. The room and its ray casting are in ``scene``, the procedural textures in
+``texture``, the moving objects (shapes and paths) in ``moving``, the sequence (settings, camera path, depth noise,
+rendering, surface samples, writing as a TUM folder) in ``render``. The names callers use are re-exported here.
 """
 
+from recon.synthetic.moving import MovingObject, make_moving_objects
 from recon.synthetic.render import (
     DEFAULT_INTRINSICS,
     SyntheticConfig,
@@ -18,10 +19,12 @@ from recon.synthetic.scene import ROOM_SIZE, SyntheticScene, make_scene
 __all__ = [
     "DEFAULT_INTRINSICS",
     "ROOM_SIZE",
+    "MovingObject",
     "SyntheticConfig",
     "SyntheticScene",
     "SyntheticSequence",
     "camera_path",
+    "make_moving_objects",
     "make_scene",
     "render_sequence",
     "sample_surface",

@@ -1,4 +1,5 @@
-"""A synthetic RGB-D sequence: its settings, the looping camera path, depth noise, rendering, surface samples.
+"""A synthetic RGB-D sequence: its settings, the looping camera path, depth noise, rendering (moving objects
+included), surface samples.
 
 Cameras follow the ``recon.types`` conventions: poses are ``T_world_cam`` (camera-to-world, world frame of
 ``recon.synthetic.scene``), OpenCV axes (x right, y down, z forward). Depth is the z coordinate in the camera
@@ -17,6 +18,7 @@ import open3d as o3d
 
 from recon.errors import ConfigError
 from recon.geometry import backproject, make_pose, transform_points
+from recon.synthetic.moving import make_moving_objects, path_fits
 from recon.synthetic.scene import ROOM_SIZE, SyntheticScene, make_scene, to_o3d_mesh
 from recon.types import Intrinsics, Sequence, Trajectory
 
@@ -44,7 +46,13 @@ class SyntheticConfig:
     ``intrinsics`` defaults to ``DEFAULT_INTRINSICS`` scaled to ``width`` x ``height``; when given, its size
     must match. ``depth_noise_std`` (metres at 1 m, growing with depth squared like a structured-light
     sensor) and ``max_depth`` (metres; farther pixels become 0) are off by default. ``seed`` drives the
-    textures, the furniture's small random placement and size changes, and the depth noise.
+    textures, the furniture's small random placement and size changes, the moving objects, and the depth noise.
+
+    ``pan_deg_per_frame`` (0: off) turns the view direction about the world vertical by that many more degrees
+    every frame, a camera panning quickly while it walks the loop (the path then closes only where the pan
+    over ``frames_per_loop`` frames is a whole number of turns). ``moving_objects`` (0: none) people and boxes
+    cross the view, walking around the room's far side (``recon.synthetic.moving``); they are rendered into
+    colour and depth, never into the reference surface, which stays the static room.
     """
 
     n_frames: int = 120
@@ -64,6 +72,8 @@ class SyntheticConfig:
     depth_noise_std: float = 0.0
     max_depth: float | None = None
     shading: float = 0.25
+    pan_deg_per_frame: float = 0.0
+    moving_objects: int = 0
 
     def __post_init__(self) -> None:
         if self.n_frames < 1:
@@ -93,6 +103,10 @@ class SyntheticConfig:
         rx, ry = self.path_radii
         if not (0 < rx < ROOM_SIZE[0] / 2 - 0.5 and 0 < ry < ROOM_SIZE[1] / 2 - 0.5):
             raise ConfigError(f"synthetic path_radii {self.path_radii} leave the room or are not positive")
+        if self.moving_objects < 0:
+            raise ConfigError(f"synthetic moving_objects must be >= 0, got {self.moving_objects}")
+        if self.moving_objects and not path_fits(self.path_radii):
+            raise ConfigError(f"synthetic path_radii {self.path_radii} leave no room for moving objects around them")
 
     @property
     def camera(self) -> Intrinsics:
@@ -114,7 +128,9 @@ class SyntheticSequence:
     colors: (N, H, W, 3) uint8 RGB. depths: (N, H, W) float32 metres along the optical axis, 0 invalid.
     poses: (N, 4, 4) float64 ground-truth ``T_world_cam`` (camera-to-world), metres.
     timestamps: (N,) float64 seconds (``fps`` Hz, from 0). surface_vertices: (V, 3) float64 world metres and
-    surface_triangles: (F, 3) int64 of the scene's reference surface (every face, seen or not).
+    surface_triangles: (F, 3) int64 of the scene's reference surface (every face, seen or not; the static
+    room only). moving_masks: (N, H, W) bool, the pixels showing a moving object, and object_poses: (K, N, 4, 4)
+    float64 ``T_world_obj`` of the K moving objects; both None without moving objects.
     """
 
     colors: np.ndarray
@@ -125,6 +141,8 @@ class SyntheticSequence:
     surface_vertices: np.ndarray
     surface_triangles: np.ndarray
     config: SyntheticConfig = field(default_factory=SyntheticConfig)
+    moving_masks: np.ndarray | None = None
+    object_poses: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.timestamps)
@@ -147,12 +165,15 @@ class SyntheticSequence:
         return to_o3d_mesh(self.surface_vertices, self.surface_triangles)
 
     def observed_points(self, stride: int = 4) -> np.ndarray:
-        """(M, 3) world points, metres, of every ``stride``-th valid depth pixel of every frame.
+        """(M, 3) world points, metres, of every ``stride``-th valid depth pixel of every frame (pixels showing a
+        moving object left out).
 
         The part of the reference surface the camera actually saw, e.g. for completeness metrics.
         """
         chunks = []
-        for depth, pose in zip(self.depths, self.poses, strict=True):
+        for k, (depth, pose) in enumerate(zip(self.depths, self.poses, strict=True)):
+            if self.moving_masks is not None:
+                depth = np.where(self.moving_masks[k], 0.0, depth).astype(depth.dtype)
             points, _ = backproject(depth, self.intrinsics, stride=stride)
             chunks.append(transform_points(pose, points))
         return np.concatenate(chunks) if chunks else np.zeros((0, 3))
@@ -164,12 +185,18 @@ class SyntheticSequence:
 
 def camera_path(config: SyntheticConfig) -> np.ndarray:
     """(N, 4, 4) float64 ``T_world_cam`` poses of the configured loop (camera-to-world, OpenCV axes)."""
-    phase = np.radians(config.start_phase_deg + config.deg_per_frame * np.arange(config.n_frames))
-    return np.stack([_pose_at(config, float(p)) for p in phase])
+    pan = np.radians(config.pan_deg_per_frame * np.arange(config.n_frames))
+    return np.stack([_pose_at(config, float(p), float(a)) for p, a in zip(_phase(config), pan, strict=True)])
 
 
-def _pose_at(config: SyntheticConfig, phi: float) -> np.ndarray:
-    """Pose at loop phase ``phi`` (radians); every term is 2 pi periodic in phi."""
+def _phase(config: SyntheticConfig) -> np.ndarray:
+    """(N,) loop phase of every frame, radians."""
+    return np.radians(config.start_phase_deg + config.deg_per_frame * np.arange(config.n_frames))
+
+
+def _pose_at(config: SyntheticConfig, phi: float, pan: float = 0.0) -> np.ndarray:
+    """Pose at loop phase ``phi`` (radians), the view turned by ``pan`` radians about the world vertical; every
+    term but the pan is 2 pi periodic in phi."""
     rx, ry = config.path_radii
     position = np.array(
         [rx * np.cos(phi), ry * np.sin(phi), config.camera_height + config.height_amplitude * np.sin(2 * phi + 0.4)]
@@ -177,6 +204,9 @@ def _pose_at(config: SyntheticConfig, phi: float) -> np.ndarray:
     jitter = config.look_jitter * np.array([np.cos(2 * phi + 1.0), np.sin(phi + 2.0), 0.3 * np.sin(3 * phi)])
     target = np.asarray(config.look_target, dtype=np.float64) + jitter
     forward = target - position
+    if pan:
+        c, s = np.cos(pan), np.sin(pan)
+        forward = np.array([c * forward[0] - s * forward[1], s * forward[0] + c * forward[1], forward[2]])
     forward /= np.linalg.norm(forward)
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
@@ -205,18 +235,27 @@ def render_sequence(config: SyntheticConfig | None = None, scene: SyntheticScene
     """Render the configured sequence (``scene`` defaults to ``make_scene(config.seed)``).
 
     Returns colours, depths along z (noise and range cut-off applied as configured), ground-truth
-    ``T_world_cam`` poses, timestamps at ``config.fps`` and the reference surface.
+    ``T_world_cam`` poses, timestamps at ``config.fps``, the reference surface (the static room) and, with moving
+    objects, their poses and the pixels showing them. A frame with moving objects is cast against one scene of
+    the static room plus the objects at that frame's poses, so the nearest surface wins every pixel.
     """
     config = SyntheticConfig() if config is None else config
     scene = make_scene(config.seed) if scene is None else scene
     intrinsics = config.camera
     poses = camera_path(config)
+    movers = make_moving_objects(config.moving_objects, config.seed, _phase(config), config.path_radii, config.fps)
     n, h, w = config.n_frames, intrinsics.height, intrinsics.width
     colors = np.empty((n, h, w, 3), dtype=np.uint8)
     depths = np.empty((n, h, w), dtype=np.float32)
+    masks = np.zeros((n, h, w), dtype=bool) if movers else None
     start = time.perf_counter()
     for i, pose in enumerate(poses):
-        colors[i], depth = scene.render(pose, intrinsics, shading=config.shading)
+        if movers:
+            frame_scene = scene.combined([m.at(i) for m in movers])
+            colors[i], depth, triangle = frame_scene.render_hits(pose, intrinsics, shading=config.shading)
+            masks[i] = triangle >= len(scene.triangles)
+        else:
+            colors[i], depth = scene.render(pose, intrinsics, shading=config.shading)
         depths[i] = _add_depth_noise(depth, config, i)
     logger.debug("rendered %d synthetic frames at %dx%d in %.2f s", n, w, h, time.perf_counter() - start)
     return SyntheticSequence(
@@ -228,6 +267,8 @@ def render_sequence(config: SyntheticConfig | None = None, scene: SyntheticScene
         surface_vertices=scene.vertices.copy(),
         surface_triangles=scene.triangles.copy(),
         config=config,
+        moving_masks=masks,
+        object_poses=np.stack([m.poses for m in movers]) if movers else None,
     )
 
 
@@ -254,7 +295,8 @@ def sample_surface(
 
 def write_synthetic(folder: str | Path, config: SyntheticConfig | None = None) -> Path:
     """Render ``config`` and write it as a TUM-layout sequence in ``folder`` (with ground truth), plus the
-    reference surface ``surface.ply`` (world frame, metres) beside it. Returns ``folder``.
+    reference surface ``surface.ply`` (world frame, metres; the static room, without moving objects) beside it.
+    Returns ``folder``.
 
     All writing goes through ``recon.io`` (``tum.write_sequence``, ``mesh.write_mesh``; both atomic).
     """

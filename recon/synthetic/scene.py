@@ -6,6 +6,9 @@ board, a picture frame, a ceiling lamp); each box's faces share one material (``
 
 World frame: metres, z up, floor at z = 0, room centred on the origin in x and y.
 
+A scene can be moved rigidly (``SyntheticScene.moved``: a moving object) and combined with others into one
+scene (``SyntheticScene.combined``), which is how a frame with moving objects is cast with correct occlusion.
+
 Rendering uses Open3D's ``RaycastingScene``. Open3D puts pixel centres at ``u + 0.5``; ``recon`` puts them at
 integer ``u`` (see ``recon.geometry.pixel_grid``), so the principal point is shifted by half a pixel when the
 rays are made.
@@ -14,7 +17,7 @@ rays are made.
 from __future__ import annotations
 
 import colorsys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 import open3d as o3d
@@ -67,6 +70,14 @@ class SyntheticScene:
         T_world_cam: (4, 4) camera-to-world pose, OpenCV axes. ``shading`` in [0, 1] is the strength of the
         fixed Lambertian term (0: flat albedo).
         """
+        color, depth, _ = self.render_hits(T_world_cam, intrinsics, shading)
+        return color, depth
+
+    def render_hits(
+        self, T_world_cam: np.ndarray, intrinsics: Intrinsics, shading: float = 0.25
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``render``'s colour and depth, plus the triangle (row of ``triangles``) each pixel sees: (H, W) int64,
+        -1 where no triangle was hit."""
         w, h = intrinsics.width, intrinsics.height
         K = intrinsics.K.copy()
         K[0, 2] += 0.5  # Open3D's pixel centres are at u + 0.5
@@ -93,7 +104,34 @@ class SyntheticScene:
             footprint = z / (f * np.maximum(cos, 0.2))  # metres per pixel on the surface
             depth[hit] = z.astype(np.float32)
             color[hit] = shade_points(self.faces, face, points, footprint, shading)
-        return color.reshape(h, w, 3), depth.reshape(h, w)
+        triangle = np.full(h * w, -1, dtype=np.int64)
+        triangle[hit] = prim[hit].astype(np.int64)
+        return color.reshape(h, w, 3), depth.reshape(h, w), triangle.reshape(h, w)
+
+    def moved(self, T_world_obj: np.ndarray) -> SyntheticScene:
+        """This scene's geometry and texture frames moved rigidly by ``T_world_obj`` (4, 4), so that its
+        vertices, given in an object frame, are in the world frame; a surface point keeps its colour."""
+        R, t = T_world_obj[:3, :3], T_world_obj[:3, 3]
+        f = self.faces
+        faces = replace(
+            f, origin=f.origin @ R.T + t, axis_u=f.axis_u @ R.T, axis_v=f.axis_v @ R.T, normal=f.normal @ R.T
+        )
+        return SyntheticScene(self.vertices @ R.T + t, self.triangles, self.triangle_face, faces, self.seed)
+
+    def combined(self, others: list[SyntheticScene]) -> SyntheticScene:
+        """One scene holding this one's triangles first (same rows) and then each of ``others``' (same frame)."""
+        scenes = [self, *others]
+        vertex_start = np.cumsum([0] + [len(s.vertices) for s in scenes[:-1]])
+        face_start = np.cumsum([0] + [len(s.faces.origin) for s in scenes[:-1]])
+        tables = [s.faces for s in scenes]
+        faces = FaceTable(**{k.name: np.concatenate([getattr(t, k.name) for t in tables]) for k in fields(FaceTable)})
+        return SyntheticScene(
+            vertices=np.concatenate([s.vertices for s in scenes]),
+            triangles=np.concatenate([s.triangles + v0 for s, v0 in zip(scenes, vertex_start, strict=True)]),
+            triangle_face=np.concatenate([s.triangle_face + f0 for s, f0 in zip(scenes, face_start, strict=True)]),
+            faces=faces,
+            seed=self.seed,
+        )
 
 
 @dataclass(frozen=True)
@@ -116,6 +154,23 @@ def make_scene(seed: int = 0) -> SyntheticScene:
     builder.add_room()
     for box in boxes:
         builder.add_box(box, builder.random_material())
+    return builder.build(seed)
+
+
+def make_box_object(
+    parts: list[tuple[np.ndarray, np.ndarray, float]], material_of: list[int], seed: int
+) -> SyntheticScene:
+    """A scene of boxes alone (no room), e.g. a moving object in its own frame (metres, z up).
+
+    parts: (centre (3,), full size (3,), yaw about z in radians) per box; material_of: per part, which of the
+    object's materials it wears (parts with the same number share one). Materials and texture seeds are drawn
+    from ``seed``.
+    """
+    rng = np.random.default_rng([seed, 0x0B1EC7])
+    builder = _SceneBuilder(rng)
+    materials = {m: builder.random_material() for m in sorted(set(material_of))}
+    for (center, size, yaw), m in zip(parts, material_of, strict=True):
+        builder.add_box(_Box(np.asarray(center, float), np.asarray(size, float), _rot_z(yaw)), materials[m])
     return builder.build(seed)
 
 

@@ -115,12 +115,12 @@ def _graph_plot(frame: ViewFrame, register: RegisterResult, optimized: OptimizeR
         if in_main[i] and in_main[j]:
             a, b = frame.horizontal(optimized.frame_poses[[i, j], :3, 3])
             links.append(plots.GraphLink(a, b, "loop" if row["accepted"] else "rejected"))
-    kept = sum(link.kind == "loop" for link in links)
+    kept, rejected = (sum(link.kind == kind for link in links) for kind in ("loop", "rejected"))
     return Picture(
         "The pose graph from above",
         plots.pose_graph(np.array(list(where.values())), links),
-        f"The reconstructed keyframes and the links between them, after optimisation; {kept} loop closures "
-        "kept (green) and the rejected ones (red, dotted). North is where the first camera looked.",
+        f"The reconstructed keyframes and the links between them, after optimisation, with the loop closures: "
+        f"{kept} kept (green), {rejected} rejected (red, dotted). North is where the first camera looked.",
     )
 
 

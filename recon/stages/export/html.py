@@ -181,7 +181,7 @@ table.figures th { background: none; font-weight: 600; width: 20em; } table.figu
 tr.kept td { background: #eef8ee; } tr.rejected td { background: #fbeeee; }
 .grid { display: flex; flex-wrap: wrap; gap: 1em; }
 figure { margin: 0.5em 0 1em; flex: 1 1 30em; max-width: 52em; }
-figcaption { font-size: 0.9em; color: #444; } figcaption b { color: #222; }
+figcaption { font-size: 0.9em; color: #444; } figcaption .cap { font-weight: 600; color: #222; }
 img { max-width: 100%; border: 1px solid #ddd; } .muted { color: #777; }
 details { margin: 0.6em 0; } summary { cursor: pointer; font-weight: 600; }
 """
@@ -205,6 +205,8 @@ _DETAILS = (
     ("depth_check", "Depth check: the scale of the translations the depth agrees with (1: metric)"),
 )
 _SHOWN = {"title", "loops", "failures", *dict(_DETAILS)}
+_LONG_TABLE = 15
+"""Loop tables with more rows than this are folded."""
 
 
 def write_report_html(
@@ -308,7 +310,7 @@ def _render_picture(picture: Picture) -> str:
     note = f"<br>{_esc(picture.note)}" if picture.note else ""
     return (
         f'<figure><img src="data:{_esc(picture.mime)};base64,{data}" alt="{_esc(picture.caption)}">'
-        f"<figcaption><b>{_esc(picture.caption)}</b>{note}</figcaption></figure>"
+        f'<figcaption><span class="cap">{_esc(picture.caption)}</span>{note}</figcaption></figure>'
     )
 
 
@@ -385,7 +387,7 @@ def _table(rows: list[Mapping[str, Any]], row_class: list[str] | None = None) ->
 
 
 def _render_loops(loops: Any) -> str:
-    """The loop table: a kept/rejected count, then one row per candidate, kept rows first."""
+    """The loop table: a kept/rejected count, then one row per candidate, kept rows first (folded when long)."""
     items = [dict(item) for item in (loops or [])]
     if not items:
         return '<p class="muted">no loop-closure candidates</p>'
@@ -393,4 +395,7 @@ def _render_loops(loops: Any) -> str:
     rejected = [x for x in items if not x.get("accepted")]
     rows = kept + rejected
     classes = ["kept"] * len(kept) + ["rejected"] * len(rejected)
-    return f"<p>{len(kept)} kept, {len(rejected)} rejected of {len(items)} candidates.</p>" + _table(rows, classes)
+    table = _table(rows, classes)
+    if len(rows) > _LONG_TABLE:
+        table = f"<details><summary>All {len(rows)} candidates</summary>{table}</details>"
+    return f"<p>{len(kept)} kept, {len(rejected)} rejected of {len(items)} candidates.</p>" + table

@@ -47,17 +47,20 @@ def _png(fig: Any) -> bytes:
 
 
 def ate_over_time(times: np.ndarray, errors: np.ndarray) -> bytes:
-    """times: (N,) seconds of the matched poses; errors: (N,) their ATE errors, metres (shown in cm)."""
+    """times: (N,) seconds of the matched poses; errors: (N,) their ATE errors, metres (shown in mm below 1 cm
+    at worst, else in cm)."""
     fig = _figure(2.8)
     ax = fig.add_subplot(1, 1, 1)
     t = np.asarray(times, dtype=np.float64) - (times[0] if len(times) else 0.0)
-    cm = np.asarray(errors, dtype=np.float64) * 100.0
-    ax.plot(t, cm, color="tab:blue", linewidth=1.2, label="error of each pose")
-    if len(cm):
-        rmse = float(np.sqrt(np.mean(cm**2)))
-        ax.axhline(rmse, color="tab:red", linestyle="--", linewidth=1.0, label=f"RMSE {rmse:.2f} cm")
+    errors = np.asarray(errors, dtype=np.float64)
+    unit, factor = ("mm", 1000.0) if len(errors) and errors.max() < 0.01 else ("cm", 100.0)
+    shown = errors * factor
+    ax.plot(t, shown, color="tab:blue", linewidth=1.2, label="error of each pose")
+    if len(shown):
+        rmse = float(np.sqrt(np.mean(shown**2)))
+        ax.axhline(rmse, color="tab:red", linestyle="--", linewidth=1.0, label=f"RMSE {rmse:.2f} {unit}")
     ax.set_xlabel("time since the first frame [s]")
-    ax.set_ylabel("error [cm]")
+    ax.set_ylabel(f"error [{unit}]")
     ax.set_ylim(bottom=0.0)
     ax.grid(True, linewidth=0.4, alpha=0.5)
     ax.legend(loc="upper left", fontsize="small")
@@ -92,7 +95,8 @@ def edge_quality(edges: Sequence[Edge], failures: Sequence[Mapping[str, Any]], f
     bottom.set_xlim(-0.5, max(frames - 0.5, 0.5))
     for ax in (top, bottom):
         ax.grid(True, linewidth=0.4, alpha=0.5)
-    top.legend(loc="lower left", fontsize="x-small", ncol=3)
+    if top.get_legend_handles_labels()[0]:
+        top.legend(loc="lower left", fontsize="x-small", ncol=3)
     return _png(fig)
 
 
@@ -138,7 +142,7 @@ _LINK_STYLE = {
     "skip": {"color": "0.7", "linewidth": 0.6, "label": "link to the keyframe after", "zorder": 1},
     "odometry": {"color": "tab:blue", "linewidth": 1.2, "label": "link to the next keyframe", "zorder": 2},
     "bridge": {"color": "tab:orange", "linewidth": 1.6, "linestyle": "--", "label": "guessed (bridged)", "zorder": 3},
-    "rejected": {"color": "tab:red", "linewidth": 0.8, "linestyle": ":", "label": "loop rejected", "zorder": 3},
+    "rejected": {"color": "tab:red", "linewidth": 1.2, "linestyle": (0, (2, 2)), "label": "loop rejected", "zorder": 3},
     "loop": {"color": "tab:green", "linewidth": 1.2, "label": "loop kept", "zorder": 4},
 }
 
@@ -162,7 +166,8 @@ def pose_graph(keyframes: np.ndarray, links: Sequence[GraphLink]) -> bytes:
     ax.set_ylabel("north [m] (the first camera looks north)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, linewidth=0.4, alpha=0.5)
-    ax.legend(loc="best", fontsize="x-small")
+    if links or len(keyframes):
+        ax.legend(loc="best", fontsize="x-small")
     return _png(fig)
 
 

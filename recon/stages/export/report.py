@@ -25,6 +25,7 @@ from recon.io.formats.atomic import atomic_write_text
 from recon.io.formats.json import write_json
 from recon.model.precision import precision_report
 from recon.stages.export.html import Picture, write_report_html
+from recon.stages.export.trust import assess_trust
 
 if TYPE_CHECKING:
     from recon.stages.loops import LoopsResult
@@ -93,7 +94,7 @@ def build_report(
         "frames_per_second": len(seq) / pipeline_seconds if pipeline_seconds > 0 else None,
         "method": method,
     }
-    return {
+    report = {
         "title": f"recon run: {seq.name}",
         "summary": summary,
         "timings": timings,
@@ -112,6 +113,8 @@ def build_report(
             "machine": precision_report(precision),
         },
     }
+    report["trust"] = assess_trust(report)
+    return report
 
 
 def write_report(

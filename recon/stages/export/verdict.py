@@ -2,7 +2,8 @@
 
 ``verdict(report)`` says whether the reconstruction can be trusted and why, from what a run records: the share
 of keyframe motion that was guessed (bridged) rather than measured, failed pairs, lost tracking (segments,
-frames left out), the depth check's scale, and the ATE where there is ground truth. ``key_figures(report)``
+frames left out), the depth check's scale, and the ATE where there is ground truth; and, where the report has
+one, from its ``trust`` section (``recon.stages.export.trust``), which then has the last word. ``key_figures(report)``
 are the numbers a user reads first, with plain names and units. Both take the dict ``build_report`` makes.
 """
 
@@ -24,7 +25,7 @@ BRIDGED_CAUTION, BRIDGED_BAD = 0.05, 0.2
 """Shares of the consecutive keyframe links whose motion was guessed (bridged)."""
 SCALE_CAUTION, SCALE_BAD = 0.03, 0.1
 """|depth-check scale - 1|: how far the trajectory's translations disagree with the depth."""
-ATE_CAUTION_M, ATE_BAD_M = 0.03, 0.1
+ATE_CAUTION_M, ATE_BAD_M = 0.05, 0.15
 """ATE RMSE against ground truth, metres."""
 COVERAGE_CAUTION, COVERAGE_BAD = 0.95, 0.5
 """Share of the frames in the reconstructed segment."""
@@ -42,16 +43,28 @@ class Verdict:
 
 
 def verdict(report: Mapping[str, Any]) -> Verdict:
-    """Whether the run's result can be trusted, and why (see the module docstring)."""
-    found: list[tuple[str, str]] = []  # (level, sentence)
+    """Whether the run's result can be trusted, and why (see the module docstring).
+
+    Where the report has a ``trust`` section (``recon.stages.export.trust.assess_trust``) it decides trusted or
+    not, with its reasons first; the checks here then only add cautions (never "Not trustworthy") for what it
+    passed.
+    """
+    found: list[tuple[str, str, bool]] = []  # (level, sentence, whether a trust section judges it too)
     checks: list[str] = []
     for judge in (_judge_coverage, _judge_bridges, _judge_failed_pairs, _judge_scale, _judge_ate):
         level, sentence = judge(report)
         if sentence:
-            (checks.append(sentence) if level == "good" else found.append((level, sentence)))
+            overlaps = judge in (_judge_coverage, _judge_bridges, _judge_scale)
+            (checks.append(sentence) if level == "good" else found.append((level, sentence, overlaps)))
     found.sort(key=lambda item: -LEVELS.index(item[0]))
+    trust = report.get("trust")
+    if isinstance(trust, Mapping) and "trusted" in trust:
+        if not trust["trusted"]:
+            reasons = [str(r) for r in trust.get("reasons", [])] or ["the run's own checks failed"]
+            return Verdict("bad", _HEADLINES["bad"], reasons + [s for _, s, overlaps in found if not overlaps], checks)
+        found = [("caution", sentence, overlaps) for _, sentence, overlaps in found]
     level = found[0][0] if found else "good"
-    return Verdict(level, _HEADLINES[level], [s for _, s in found], checks)
+    return Verdict(level, _HEADLINES[level], [s for _, s, _ in found], checks)
 
 
 def _judge_coverage(report: Mapping[str, Any]) -> tuple[str, str]:

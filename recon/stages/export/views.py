@@ -19,7 +19,7 @@ import numpy as np
 
 from recon.types import Mesh
 
-__all__ = ["MESH_NOTE", "VIEWS", "MeshView", "ViewFrame", "encode_png", "render_view", "render_views"]
+__all__ = ["MESH_NOTE", "VIEWS", "MeshScene", "MeshView", "ViewFrame", "encode_png", "render_view", "render_views"]
 
 logger = logging.getLogger(__name__)
 
@@ -105,11 +105,11 @@ def render_views(
     An empty mesh gives no pictures."""
     if mesh.is_empty:
         return {}
-    scene = _Scene(mesh)
+    scene = MeshScene(mesh)
     return {view.name: render_view(scene, view, frame, size) for view in views}
 
 
-def render_view(scene: _Scene, view: MeshView, frame: ViewFrame, size: tuple[int, int]) -> np.ndarray:
+def render_view(scene: MeshScene, view: MeshView, frame: ViewFrame, size: tuple[int, int]) -> np.ndarray:
     """One view: (H, W, 3) uint8 RGB, the mesh framed to fill it (orthographic), white background."""
     width, height = size
     d = view.direction(frame)
@@ -150,7 +150,7 @@ def _ray_origins(
     return (row_start[:, None, :] + col_step[None, :, :]).reshape(-1, 3)
 
 
-class _Scene:
+class MeshScene:
     """A mesh in Embree's ray caster, with its face normals and colours."""
 
     def __init__(self, mesh: Mesh) -> None:
@@ -171,6 +171,7 @@ class _Scene:
             o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32))
         )
         self._o3d = o3d
+        self._hits: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def _first_front_hits(self, origins: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per ray from ``origins`` (R, 3) float32 along ``d``: the first front-facing triangle hit (-1: none)
@@ -200,7 +201,10 @@ class _Scene:
         self, origins: np.ndarray, d: np.ndarray, shading: str, right: np.ndarray, image_up: np.ndarray
     ) -> np.ndarray:
         """(R, 3) float32 RGB in [0, 1] along the rays from ``origins`` (R, 3) in direction ``d`` (3,)."""
-        prim, uv = self._first_front_hits(origins, d)
+        key = (tuple(np.round(d, 9)), len(origins), float(origins[0, 0]))
+        if key not in self._hits:  # the grey view looks from where a coloured one did: one cast for both
+            self._hits = {key: self._first_front_hits(origins, d)}
+        prim, uv = self._hits[key]
         out = np.empty((len(origins), 3), dtype=np.float32)
         out[:] = _BACKGROUND
         hit = np.flatnonzero(prim >= 0)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from recon.geometry import make_pose
-from recon.stages.export.html import write_report_html, write_trajectory_plot
+from recon.stages.export.html import Picture, write_report_html, write_trajectory_plot
 from recon.types import Trajectory
 
 
@@ -88,12 +88,51 @@ def test_report_html_has_numbers_images_and_escapes(tmp_path: Path) -> None:
         assert number in text, number
     assert "1 kept, 1 rejected of 2 candidates" in text
     assert "pair 5-6 failed" in text
-    assert "<script" not in text and "<img src=x" not in text and "<b>" not in text
+    assert text.count("<script") == 1 and "<img src=x" not in text and "<b>" not in text  # only the page's own
     assert "&lt;script&gt;alert(&#x27;x&#x27;)&lt;/script&gt;" in text
     assert "trajectory &lt;top&gt;" in text and "image not available" in text
     # The image is embedded and decodes back to the PNG; nothing is fetched from elsewhere.
     match = re.search(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', text)
     assert match is not None
     assert base64.b64decode(match.group(1)) == png.read_bytes()
-    assert not re.search(r'(src|href)="(?!data:)', text)
+    assert not re.search(r'(src|href)="(?!data:|report\.json")', text)  # only the link to report.json beside it
+    assert '<a href="report.json">' in text
     assert sorted(os.listdir(tmp_path)) == ["report.html", "trajectory.png"]
+
+
+def test_report_page_puts_the_verdict_and_key_figures_first_and_embeds_pictures(tmp_path: Path) -> None:
+    report = {
+        "title": "recon run: room",
+        "summary": {
+            "sequence": "room",
+            "frames": 100,
+            "frames_reconstructed": 100,
+            "keyframes": 20,
+            "segments": 1,
+            "edges_odometry": 19,
+            "edges_skip": 18,
+            "edges_bridge": 0,
+            "edges_refined": 37,
+            "mesh_vertices": 5000,
+            "mesh_triangles": 9000,
+            "method": "learned+refine",
+        },
+        "metrics": {"ate": {"rmse_m": 0.0123, "max_m": 0.03, "matched": 100}},
+        "depth_check": {"gap_frames": 5, "estimate_scale": 1.01},
+        "edges": {"odometry": {"count": 19, "failed": 0}},
+        "loops": [],
+        "failures": [],
+    }
+    view = Picture("From above", b"\x89PNG-view", "a note <on> reading it")
+    plot = Picture("Time per stage", b"\x89PNG-plot")
+    text = write_report_html(tmp_path / "report.html", report, views=[view], plots=[plot]).read_text()
+    order = [text.index(s) for s in ('class="verdict good"', "Key figures", "The mesh", "Plots", "All numbers")]
+    assert order == sorted(order)
+    assert "Trustworthy." in text and "1.23 cm" in text  # the ATE in words, with a unit
+    assert "Frames in the reconstruction" in text and "100 of 100 (100%)" in text
+    key_figures = text[text.index("Key figures") : text.index("The mesh")]
+    assert "edges_skip" not in key_figures and "frames_reconstructed" not in key_figures  # plain names only
+    for picture in (view, plot):
+        assert base64.b64encode(picture.data).decode() in text
+    assert "a note &lt;on&gt; reading it" in text
+    assert "<script>" in text and "data-loaded" in text  # the browser test's marker
