@@ -1,8 +1,8 @@
 """Fuse a sequence at its ground-truth poses with recon's own TSDF fusion: the benchmark's mesh reference.
 
-Glue only: ``recon.stages.fuse.fuse_frames`` with the pipeline's default ``fuse`` configuration (``recon.config.load_config()
-.fuse``, the same section ``recon run`` uses), every frame that has a ground-truth pose, at that pose. Writes into
-``OUT``: ``mesh.ply`` (world frame of the ground truth, metres), ``trajectory.tum`` (the ground-truth poses of
+Glue only: ``recon.stages.fuse.fuse_frames`` with the pipeline's default ``fuse`` configuration
+(``recon.config.load_config().fuse``, the same section ``recon run`` uses), every frame that has a ground-truth
+pose, at that pose. Writes into ``OUT``: ``mesh.ply`` (world frame of the ground truth, metres), ``trajectory.tum`` (the ground-truth poses of
 the fused frames) and ``report.json`` (frames, fuse seconds, mesh size, the fuse configuration).
 
     python pipelines/reconstruct/gt_poses.py SEQUENCE --out DIR
@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from recon.config import load_config
-from recon.stages.fuse import fuse_frames
 from recon.io import open_sequence
 from recon.io.formats.atomic import atomic_write_text
 from recon.io.formats.mesh import write_mesh
 from recon.io.formats.trajectory import write_tum
+from recon.stages.fuse import fuse_frames
 from recon.types import Frame, Trajectory
 
 

@@ -4,8 +4,8 @@ Each (dataset, variant) pair is one child process, so its peak memory (``os.wait
 and its timings do not leak into the others: ``python -m recon.cli run SEQ --out DIR --set ...`` for the recon
 variants, ``gt_poses.py`` (recon's fusion at the ground-truth poses: the mesh reference) and ``open3d_system.py``
 (Open3D 0.19's reconstruction system, run from its own environment). Glue only: everything is computed by ``recon``
-(the pipeline, ``recon.stages.fuse``, ``recon.evaluate``, ``recon.evaluate.mesh``, ``recon.synthetic``) or by Open3D's system;
-this script reads their outputs and writes the tables.
+(the pipeline, ``recon.stages.fuse``, ``recon.evaluate``, ``recon.evaluate.mesh``, ``recon.synthetic``) or by
+Open3D's system; this script reads their outputs and writes the tables.
 
     python pipelines/reconstruct/run.py --out /work/bench/reconstruct --quick
 

@@ -164,10 +164,10 @@ def set_ratios(rows: list[Row]) -> None:
 def trust_findings(rows: list[Row]) -> dict[str, list[str]]:
     """How the trust verdict matches the ATE, row labels per finding.
 
-    ``missed``: subsampled or stressed runs whose ATE exceeds FLAG_RATIO x full rate, not flagged; ``caught``: those flagged;
-    ``false_alarms``: full-rate runs flagged; ``flagged_ok``: subsampled runs flagged whose ATE ratio is within
-    FLAG_RATIO (or unknown); ``silent_full_rate``: full-rate runs not flagged; ``errored``: runs that ended with an
-    error (``recon run`` exit status not 0: loud, not silent, but no ATE).
+    ``missed``: subsampled or stressed runs whose ATE exceeds FLAG_RATIO x full rate, not flagged; ``caught``:
+    those flagged; ``false_alarms``: full-rate runs flagged; ``flagged_ok``: subsampled or stressed runs flagged
+    whose ATE ratio is within FLAG_RATIO (or unknown); ``silent_full_rate``: full-rate runs not flagged;
+    ``errored``: runs that ended with an error (``recon run`` exit status not 0: loud, not silent, but no ATE).
     """
     kinds = ("missed", "caught", "false_alarms", "flagged_ok", "silent_full_rate", "errored")
     out: dict[str, list[str]] = {k: [] for k in kinds}

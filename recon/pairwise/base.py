@@ -29,18 +29,6 @@ from recon.types import Frame, PairResult
 
 log = logging.getLogger(__name__)
 
-__all__ = [
-    "METHODS",
-    "LazyFactory",
-    "PairwiseMethod",
-    "PairwiseMethodBase",
-    "correspondence_information",
-    "make_method",
-    "method_names",
-    "register_many",
-    "register_method",
-]
-
 
 @runtime_checkable
 class PairwiseMethod(Protocol):
