@@ -2,8 +2,9 @@
 
 Glue only: ``recon.stages.fuse.fuse_frames`` with the pipeline's default ``fuse`` configuration
 (``recon.config.load_config().fuse``, the same section ``recon run`` uses), every frame that has a ground-truth
-pose, at that pose. Writes into ``OUT``: ``mesh.ply`` (world frame of the ground truth, metres), ``trajectory.tum`` (the ground-truth poses of
-the fused frames) and ``report.json`` (frames, fuse seconds, mesh size, the fuse configuration).
+pose, at that pose. Writes into ``OUT``: ``mesh.ply`` (world frame of the ground truth, metres),
+``trajectory.tum`` (the ground-truth poses of the fused frames) and ``report.json`` (frames, fuse seconds, mesh
+size, the fuse configuration).
 
     python pipelines/reconstruct/gt_poses.py SEQUENCE --out DIR
 
