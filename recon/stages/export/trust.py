@@ -2,6 +2,7 @@
 
 A reconstruction whose registration failed quietly still produces a mesh and a trajectory; these signals say so:
 
+- redundancy: a reconstruction of one keyframe pair has nothing to check it against (no skip edge, no loop);
 - bridged share: consecutive keyframe pairs that no method registered, stood in for by constant velocity;
 - check pass rate: consecutive keyframe pairs whose pose passed the geometric check;
 - segments: tracking lost for good at least once (only the largest segment is reconstructed);
@@ -26,6 +27,8 @@ __all__ = ["TrustLimits", "assess_trust"]
 class TrustLimits:
     """Where each signal stops being trustworthy."""
 
+    min_keyframe_pairs: int = 2
+    """Fewer consecutive keyframe pairs than this leave no measurement to cross-check another (a 5-frame clip)."""
     max_bridged_share: float = 0.1
     min_check_pass_rate: float = 0.85
     max_segments: int = 1
@@ -50,6 +53,7 @@ def assess_trust(report: dict[str, Any], limits: TrustLimits | None = None) -> d
     frames = int(summary.get("frames", 0))
     depth = report.get("depth_check", {})
     signals = {
+        "keyframe_pairs": pairs,
         "bridged_share": bridged / pairs if pairs else 0.0,
         "check_pass_rate": int(odometry.get("count", 0)) / attempted if attempted else None,
         "segments": int(summary.get("segments", 1)),
@@ -62,6 +66,8 @@ def assess_trust(report: dict[str, Any], limits: TrustLimits | None = None) -> d
 
 def _reasons(signals: dict[str, Any], bridged: int, pairs: int, limits: TrustLimits) -> list[str]:
     out = []
+    if 0 < pairs < limits.min_keyframe_pairs:
+        out.append(f"only {pairs} keyframe pair: nothing cross-checks its registration")
     if signals["bridged_share"] > limits.max_bridged_share:
         out.append(f"{bridged} of {pairs} consecutive keyframe pairs could not be registered (bridged by a guess)")
     rate = signals["check_pass_rate"]

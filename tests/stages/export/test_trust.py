@@ -23,7 +23,8 @@ def _report(keyframes: int = 25, bridges: int = 0, failed: int = 0, segments: in
 def test_a_good_run_is_trusted() -> None:
     trust = assess_trust(_report())
     assert trust["trusted"] and trust["reasons"] == []
-    assert trust["bridged_share"] == 0.0 and trust["check_pass_rate"] == 1.0 and trust["depth_scale"] == 1.0
+    assert trust["keyframe_pairs"] == 24 and trust["bridged_share"] == 0.0
+    assert trust["check_pass_rate"] == 1.0 and trust["depth_scale"] == 1.0
 
 
 @pytest.mark.parametrize(
@@ -34,6 +35,7 @@ def test_a_good_run_is_trusted() -> None:
         (_report(segments=2), "tracking was lost"),
         (_report(reconstructed=60), "50% of the frames"),
         (_report(scale=1.4), "1.40x its true size"),
+        (_report(keyframes=2), "nothing cross-checks"),  # five frames of a keyframe-only recording
     ],
 )
 def test_each_failed_signal_is_named(report: dict, words: str) -> None:
