@@ -95,11 +95,29 @@ class RegistrationModel(nn.Module):
 
         Both views go through the encoder as one batch (BatchNorm sees both, as in the original code).
         """
+        B = rgb_a.shape[0]
+        feats = self.encoder(torch.cat([rgb_a, rgb_b], 0))
+        return self.align(feats[:B], depth_a, K_a, feats[B:], depth_b, K_b, stage, generator)
+
+    def align(
+        self,
+        feat_a: torch.Tensor,
+        depth_a: torch.Tensor,
+        K_a: torch.Tensor,
+        feat_b: torch.Tensor,
+        depth_b: torch.Tensor,
+        K_b: torch.Tensor,
+        stage: str = "train",
+        generator: torch.Generator | None = None,
+    ) -> RegistrationOutput:
+        """``forward`` from the views' encoder features (B, F, H, W): matching, alignment, refit.
+
+        At inference a frame's features do not depend on the other view (BatchNorm uses its running statistics),
+        so a caller may encode each frame once and align it in every pair it takes part in.
+        """
         c = self.config
         test = stage == "test"
-        B, _, H, W = rgb_a.shape
-        feats = self.encoder(torch.cat([rgb_a, rgb_b], 0))
-        feat_a, feat_b = feats[:B], feats[B:]
+        B, _, H, W = feat_a.shape
         xyz_a, valid_a = backproject(depth_a, K_a)
         xyz_b, valid_b = backproject(depth_b, K_b)
         corr = find_correspondences(
@@ -113,7 +131,7 @@ class RegistrationModel(nn.Module):
             coarse_factor=c.coarse_factor,
             coarse_candidates=c.coarse_candidates,
             generator=generator,
-            shortlist_dtype=compute_dtype(c.precision, feats.device),
+            shortlist_dtype=compute_dtype(c.precision, feat_a.device),
         )
         pa = torch.gather(xyz_a, 1, corr.idx_a.unsqueeze(-1).expand(-1, -1, 3))
         pb = torch.gather(xyz_b, 1, corr.idx_b.unsqueeze(-1).expand(-1, -1, 3))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +90,8 @@ class LearnedRegistration(PairwiseMethodBase):
         self.model = model.to(self.device).eval()
         self.config = model.config
         self.batch_size = max(1, batch_size)
+        self.feature_cache = 64
+        self._feature_cache: OrderedDict[int, tuple[np.ndarray, torch.Tensor]] = OrderedDict()
 
     def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
         return self.register_many([(frame_a, frame_b)])[0]
@@ -112,13 +115,13 @@ class LearnedRegistration(PairwiseMethodBase):
                     time.perf_counter() - start,
                 )
                 continue
-            ready.append((n, pa, pb))
+            ready.append((n, a, pa, b, pb))
         for chunk_start in range(0, len(ready), self.batch_size):
             chunk = ready[chunk_start : chunk_start + self.batch_size]
             start = time.perf_counter()
-            outs = self._run([c[1] for c in chunk], [c[2] for c in chunk])
+            outs = self._run([(c[1], c[2]) for c in chunk], [(c[3], c[4]) for c in chunk])
             seconds = (time.perf_counter() - start) / len(chunk)
-            for (n, _, _), res in zip(chunk, outs, strict=True):
+            for (n, *_), res in zip(chunk, outs, strict=True):
                 res.seconds = seconds
                 results[n] = res
         return [r if r is not None else PairResult.failed("not registered") for r in results]
@@ -131,14 +134,49 @@ class LearnedRegistration(PairwiseMethodBase):
         return resize_frame(color, depth, frame.intrinsics, self.config.image_height, self.config.image_width)
 
     @torch.no_grad()
-    def _run(self, prep_a: list[tuple], prep_b: list[tuple]) -> list[PairResult]:
-        batch = to_batch(*zip(*prep_a, strict=True), device=self.device) + to_batch(
-            *zip(*prep_b, strict=True), device=self.device
-        )
+    def _run(self, views_a: list[tuple[Frame, tuple]], views_b: list[tuple[Frame, tuple]]) -> list[PairResult]:
+        """Register each b to its a: (frame, its resized arrays) per view, features from the cache."""
+        _, depth_a, K_a = to_batch(*zip(*(p for _, p in views_a), strict=True), device=self.device)
+        _, depth_b, K_b = to_batch(*zip(*(p for _, p in views_b), strict=True), device=self.device)
+        feats = self._features([*views_a, *views_b])
         # A fixed seed per call: the same pair always gets the same random subsets, hence the same pose.
         generator = torch.Generator().manual_seed(self.config.seed)
-        out = self.model(*batch, stage="test", generator=generator)
-        return [self._result(out, i) for i in range(len(prep_a))]
+        B = len(views_a)
+        out = self.model.align(feats[:B], depth_a, K_a, feats[B:], depth_b, K_b, stage="test", generator=generator)
+        return [self._result(out, i) for i in range(B)]
+
+    def _features(self, views: list[tuple[Frame, tuple]]) -> torch.Tensor:
+        """(N, F, H, W) encoder features of the views' frames, each frame encoded once while it is cached.
+
+        A keyframe takes part in several edges and loop candidates. At inference its features do not depend on the
+        pair (eval-mode BatchNorm), so they are kept per frame (by identity of its colour image: a frame decoded
+        again is encoded again) for the ``feature_cache`` most recently used frames.
+        """
+        found: list[torch.Tensor | None] = [self._cached(frame) for frame, _ in views]
+        todo: dict[int, list[int]] = {}
+        for k, (frame, _) in enumerate(views):
+            if found[k] is None:
+                todo.setdefault(id(frame.color), []).append(k)
+        if todo:
+            first = [ks[0] for ks in todo.values()]
+            rgb, _, _ = to_batch(*zip(*(views[k][1] for k in first), strict=True), device=self.device)
+            for ks, feat in zip(todo.values(), self.model.encoder(rgb), strict=True):
+                self._store(views[ks[0]][0], feat)
+                for k in ks:
+                    found[k] = feat
+        return torch.stack(found)  # type: ignore[arg-type]
+
+    def _cached(self, frame: Frame) -> torch.Tensor | None:
+        entry = self._feature_cache.get(id(frame.color))
+        if entry is None or entry[0] is not frame.color:
+            return None
+        self._feature_cache.move_to_end(id(frame.color))
+        return entry[1]
+
+    def _store(self, frame: Frame, feat: torch.Tensor) -> None:
+        self._feature_cache[id(frame.color)] = (frame.color, feat)
+        while len(self._feature_cache) > self.feature_cache:
+            self._feature_cache.popitem(last=False)
 
     def _result(self, out: Any, i: int) -> PairResult:
         c = self.config

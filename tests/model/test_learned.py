@@ -114,3 +114,21 @@ def test_registered_by_name() -> None:
 
     method = make_method("learned", random_init=True, config=SMALL)
     assert method.name == "learned"
+
+
+def test_each_frame_is_encoded_once_and_the_poses_do_not_change() -> None:
+    seq = render_sequence(SyntheticConfig(n_frames=12, width=128, height=96)).to_sequence()
+    f0, f1, f2 = seq[0], seq[3], seq[6]
+    pairs = [(f0, f1), (f1, f2), (f0, f2)]
+    cached = LearnedRegistration.from_random_init(0, SMALL)
+    encoded: list[int] = []
+    cached.model.encoder.register_forward_hook(lambda _m, inputs, _o: encoded.append(len(inputs[0])))
+    together = cached.register_many(pairs)
+    assert sum(encoded) == 3  # three frames, three encodings, for six views
+    for (a, b), result in zip(pairs, together, strict=True):
+        alone = LearnedRegistration.from_random_init(0, SMALL).register(a, b)  # a fresh cache for each pair
+        np.testing.assert_allclose(result.T_a_b, alone.T_a_b, atol=1e-5)
+    cached.register(f0, f1)
+    assert sum(encoded) == 3  # both frames still cached
+    cached.register(seq[0], f1)  # the same frame decoded again is another image: encoded again
+    assert sum(encoded) == 4
