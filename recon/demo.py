@@ -17,9 +17,6 @@ from recon.synthetic import SyntheticConfig, write_synthetic
 
 logger = logging.getLogger(__name__)
 
-DEMO_OVERRIDES = ("train.steps=10",)
-"""A short train stage: the demo shows every stage at work in well under a minute on two cores."""
-
 
 @dataclass
 class DemoResult:
@@ -28,8 +25,9 @@ class DemoResult:
 
 
 def demo_config(overrides: tuple[str, ...] | list[str] = ()) -> Config:
-    """The configuration of the demo: the defaults, a short train stage, then ``overrides``."""
-    return load_config([], [*DEMO_OVERRIDES, *overrides])
+    """The configuration of the demo: the defaults (the train stage measures its budget on the 60 frames and, on a
+    CPU, does not train), then ``overrides``."""
+    return load_config([], list(overrides))
 
 
 def run_demo(

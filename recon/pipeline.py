@@ -151,7 +151,7 @@ class _Run:
             "train": _Stage(
                 ("model", "train"),
                 self._compute_train,
-                save=lambda r: self._save_record("train", r) + [Path(r.model_path)],
+                save=lambda r: self._save_record("train", r) + ([Path(r.model_path)] if r.model_path else []),
                 load=self._load_train,
                 extra=self._train_extra,
                 skip=lambda: self._train_skip_reason() is not None,

@@ -9,7 +9,7 @@ from recon.io.formats.mesh import read_mesh
 
 
 def test_demo_reconstructs_the_synthetic_room_and_reuses_it(tmp_path: Path) -> None:
-    config = demo_config(["train.steps=2", "train.val_pairs=2"])
+    config = demo_config(["train.steps=2", "train.val_pairs=2", "train.budget=0"])
     first = run_demo(tmp_path, n_frames=24, size=(160, 120), config=config)
     assert (first.sequence_dir / "rgb.txt").is_file()
     assert first.run.ate_rmse_m is not None and first.run.ate_rmse_m < 0.01  # exact poses, textured room

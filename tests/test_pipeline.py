@@ -352,6 +352,7 @@ def test_train_stage_adapts_and_reports_before_and_after(small_seq: Path, tmp_pa
         "train.batch_size=1",
         "train.frame_gap=5",
         "train.val_pairs=2",
+        "train.budget=0",
         "register.refine.enabled=false",
     ]
     result = run_pipeline(small_seq, tmp_path / "run", config(*overrides))
@@ -371,7 +372,7 @@ def test_adapted_weights_are_adopted_only_when_they_lower_the_loss(small_seq: Pa
         "loops.enabled=false",
         "register.refine.enabled=false",
     ]
-    adapt = ["train.steps=2", "train.batch_size=1", "train.frame_gap=5", "train.val_pairs=2"]
+    adapt = ["train.steps=2", "train.batch_size=1", "train.frame_gap=5", "train.val_pairs=2", "train.budget=0"]
     run_pipeline(small_seq, tmp_path / "untrained", config(*base, "train.steps=0"))
     kept = run_pipeline(small_seq, tmp_path / "kept", config(*base, *adapt, "train.adopt_min_gain=1.0"))
     assert kept.stage("train").status == "ran" and kept.report["train"]["adopted"] is False
@@ -382,6 +383,22 @@ def test_adapted_weights_are_adopted_only_when_they_lower_the_loss(small_seq: Pa
     adopted = run_pipeline(small_seq, tmp_path / "adopted", config(*base, *adapt, "train.adopt_min_gain=-1.0"))
     assert adopted.report["train"]["adopted"] is True
     assert (tmp_path / "adopted" / "trajectory.tum").read_bytes() != (
+        tmp_path / "untrained" / "trajectory.tum"
+    ).read_bytes()
+
+
+def test_a_train_budget_too_small_for_its_steps_trains_nothing(small_seq: Path, tmp_path: Path) -> None:
+    base = ["register.checkpoint=random-init", "register.keyframes.every=10", "loops.enabled=false"]
+    base.append("register.refine.enabled=false")  # refinement is not bit-reproducible
+    run_pipeline(small_seq, tmp_path / "untrained", config(*base, "train.steps=0"))
+    # the default budget: a fifth of frames x the measured decode-and-fuse time, far below 20 steps of the model
+    result = run_pipeline(small_seq, tmp_path / "run", config(*base, "train.min_steps=20"))
+    train = result.report["train"]
+    assert result.stage("train").status == "ran" and train["steps"] == 0 and train["adopted"] is False
+    assert "not trained" in train["reason"] and 0 < train["budget_seconds"] < 1
+    assert result.stage("train").seconds < result.stage("register").seconds + result.stage("fuse").seconds
+    assert not (tmp_path / "run" / "stages" / "train" / "model.pt").exists()
+    assert (tmp_path / "run" / "trajectory.tum").read_bytes() == (
         tmp_path / "untrained" / "trajectory.tum"
     ).read_bytes()
 

@@ -219,6 +219,8 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "optimize.inlier_probability", 0.0 < opt.inlier_probability < 1.0, "in (0, 1)"
     yield "optimize.prior_sigma", opt.prior_sigma > 0, "> 0"
     yield "optimize.cauchy_scale", opt.cauchy_scale > 0, "> 0"
+    yield "train.budget", c.train.budget >= 0, ">= 0 (0 = no time limit)"
+    yield "train.min_steps", c.train.min_steps >= 0, ">= 0"
 
 
 def config_dict(config: Config) -> dict[str, Any]:

@@ -126,17 +126,25 @@ class TrainConfig:
     """Unsupervised training (Sec. 4 of the paper): pairs a fixed frame gap apart, Adam, no pose labels."""
 
     steps: int = 100
-    """The budget of ``recon run``'s train stage (fine-tuning the shipped model on the sequence itself);
-    ``configs/cpu.yaml`` and ``configs/paper.yaml`` train from scratch."""
+    """The most steps of ``recon run``'s train stage (fine-tuning the shipped model on the sequence itself) and the
+    steps of ``recon train``; ``configs/cpu.yaml`` and ``configs/paper.yaml`` train from scratch."""
+    budget: float = 0.2
+    """``recon run``: the train stage's time budget as a fraction of a lower bound of the other stages' time
+    (frames x the measured seconds to decode and fuse one; ``recon.train.budget``); 0 = no time limit."""
+    min_steps: int = 20
+    """``recon run``: a budget that buys fewer steps than this (or than ``steps``) trains nothing."""
     adopt_min_gain: float = 0.02
     """``recon run``: the adapted weights replace the starting ones only when they lower the mean test-time loss
-    of the sequence's evaluation pairs (no ground truth) by at least this fraction."""
+    of the sequence's held-back evaluation pairs (no ground truth) by at least this fraction and do not lower
+    the pairs' geometric check pass rate."""
     batch_size: int = 2
     """Pairs per step (the paper: 8, in ``configs/paper.yaml``)."""
     lr: float = 1e-4
     beta1: float = 0.9
     beta2: float = 0.99
     frame_gap: int = 20
+    """Frames between the two views of a training pair. ``recon run`` takes it as the longest gap tried: the
+    first of it, its half, its quarter, ... at which the starting model's pairs pass the geometric check."""
     gap_jitter: int = 0
     """Draw each pair's gap uniformly from [frame_gap - gap_jitter, frame_gap + gap_jitter]."""
     seed: int = 0

@@ -102,9 +102,17 @@ class ModelInputs:
 
 
 class PairSampler:
-    """Random pairs (i, i + gap) from a list of sequences; ReconError for a sequence with no pair."""
+    """Random pairs (i, i + gap) from a list of sequences; ReconError for a sequence with no pair.
 
-    def __init__(self, sequences: list[Sequence], gap: int, jitter: int = 0) -> None:
+    held_out: (sequence, frame) that no pair may use (the train stage's evaluation frames); a draw that uses one
+    is drawn again (the draws of a sampler without any are unchanged).
+    """
+
+    _REDRAWS = 100
+
+    def __init__(
+        self, sequences: list[Sequence], gap: int, jitter: int = 0, held_out: set[tuple[int, int]] | None = None
+    ) -> None:
         if gap < 1 or jitter < 0 or jitter >= gap:
             raise ReconError(f"frame_gap must be >= 1 and gap_jitter in [0, frame_gap): {gap}, {jitter}")
         for seq in sequences:
@@ -112,10 +120,20 @@ class PairSampler:
                 raise ReconError(f"sequence {seq.name!r} has {len(seq)} frames, too short for pairs {gap} frames apart")
         self.lengths = [len(s) for s in sequences]
         self.gap, self.jitter = gap, jitter
+        self.held_out = held_out or set()
         self.starts = np.cumsum([0] + [n - gap for n in self.lengths])
 
     def sample(self, batch: int, generator: torch.Generator) -> list[tuple[int, int, int]]:
         """``batch`` (sequence, i, j) triples, j - i = gap (+- jitter), drawn with ``generator``."""
+        out = self._draw(batch, generator)
+        for _ in range(self._REDRAWS):
+            kept = [t for t in out if (t[0], t[1]) not in self.held_out and (t[0], t[2]) not in self.held_out]
+            if len(kept) == len(out):
+                break
+            out = kept + self._draw(batch - len(kept), generator)
+        return out
+
+    def _draw(self, batch: int, generator: torch.Generator) -> list[tuple[int, int, int]]:
         flat = torch.randint(0, int(self.starts[-1]), (batch,), generator=generator).tolist()
         jit = torch.randint(-self.jitter, self.jitter + 1, (batch,), generator=generator).tolist()
         out = []
@@ -189,6 +207,8 @@ def train(
     resume: bool = True,
     progress: Callable[[TrainProgress], None] | None = None,
     init_checkpoint: str | Path | None = None,
+    held_out: set[tuple[int, int]] | None = None,
+    max_seconds: float | None = None,
 ) -> TrainResult:
     """Train the model on ``sequences`` for ``config.train.steps`` steps, writing into ``out_dir``.
 
@@ -198,7 +218,9 @@ def train(
     bit-identical to an uninterrupted one). ``progress`` is called every ``log_every`` steps.
     ``init_checkpoint``: a ``model.pt``/``checkpoint.pt`` whose weights (not its optimizer) start the run
     when there is no checkpoint to resume from (fine-tuning, e.g. the shipped weights); its architecture
-    must match the model config.
+    must match the model config. held_out: (sequence, frame) no training pair uses (``PairSampler``).
+    max_seconds: stop (checkpointed, ``TrainResult.steps`` below ``train.steps``) before a step that would end
+    later than this many seconds after the first one began (which always runs).
     Raises ReconError for a sequence shorter than the frame gap, CheckpointError for a checkpoint
     that does not belong to this run.
     """
@@ -210,7 +232,7 @@ def train(
     device = select_device(tcfg.device)
     if tcfg.num_threads > 0:
         torch.set_num_threads(tcfg.num_threads)
-    sampler = PairSampler(sequences, tcfg.frame_gap, tcfg.gap_jitter)
+    sampler = PairSampler(sequences, tcfg.frame_gap, tcfg.gap_jitter, held_out)
     frames = ModelInputs(sequences, mcfg.image_height, mcfg.image_width, tcfg.cache_frames)
     torch.manual_seed(tcfg.seed)
     model = RegistrationModel(mcfg).to(device)
@@ -249,6 +271,12 @@ def train(
     n_logged, t_window, t_start = 0, time.perf_counter(), time.perf_counter()
     start_step, last_val = step, None
     while step < tcfg.steps:
+        if max_seconds is not None and step > start_step:
+            per_step = (time.perf_counter() - t_start) / (step - start_step)
+            if time.perf_counter() - t_start + per_step > max_seconds:
+                logger.info("training stops at step %d of %d: %.1f s budget spent", step, tcfg.steps, max_seconds)
+                save_checkpoint(ckpt_path, payload(step, with_optimizer=True))
+                break
         triples = sampler.sample(tcfg.batch_size, generator)
         batch = frames.batch(triples, device)
         result = model(*batch, stage="train", generator=generator)

@@ -146,9 +146,13 @@ def _train_report(result: Any, skipped: str | None) -> dict[str, Any]:
         "steps": result.steps,
         "init": result.init,
         "pairs": len(result.pairs),
+        "frame_gap": result.frame_gap,
+        "gap_pass_rates": result.gap_pass_rates,
+        "budget_seconds": result.budget_seconds,
         "before": result.before,
         "after": result.after,
         "adopted": result.adopted,
+        "reason": result.reason,
     }
 
 

@@ -1,0 +1,86 @@
+"""What the train stage of ``recon run`` may spend, and on which pairs, both measured on the sequence itself.
+
+- The time budget: ``train.budget`` times a lower bound of the other stages' time. Every frame of a default run
+  is decoded and integrated into the fuse stage's TSDF at least once, so ``n_frames`` times that per-frame floor
+  (measured here on a few of the sequence's own frames) bounds the other stages from below on any machine, and a
+  budget that is a fraction of it stays within that fraction of them. (Here, AMD EPYC without native bf16: the
+  floor is about 30 ms a frame and the other stages take about 6 times it.)
+- The cost of a training step: one step timed on a pair of the sequence, so that a budget too small for
+  ``train.min_steps`` steps is known before any is spent.
+- The frame gap of the training pairs: the longest of ``train.frame_gap``, its half, its quarter, ... down to 1 at
+  which the starting model's own test-time pose of most sample pairs passes the register stage's geometric check
+  (``register.check``), so that pairs overlap whatever the frame rate or the speed of the camera (no pose labels).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+import torch
+
+from recon.config import FuseConfig, ModelConfig, TrainConfig
+from recon.errors import InputError
+from recon.model import RegistrationModel
+from recon.model.losses import render_losses
+from recon.train.loop import ModelInputs
+from recon.tsdf import TsdfVolume
+from recon.types import Sequence
+
+__all__ = ["candidate_gaps", "frame_floor_seconds", "seconds_per_step"]
+
+
+_PROBE_FRAMES = 3
+"""Frames (spread over the sequence) timed for the per-frame floor."""
+
+
+def frame_floor_seconds(sequence: Sequence, fuse: FuseConfig, probes: int = _PROBE_FRAMES) -> float:
+    """Median seconds to decode one frame of ``sequence`` and integrate it into a TSDF at ``fuse``'s settings.
+
+    The frames are integrated at the identity into a scratch volume (the cost of integration depends on the
+    voxels a frame touches, not on where it lands). 0.0 when no probe frame can be decoded.
+    """
+    picks = np.unique(np.linspace(0, len(sequence) - 1, max(probes, 1)).round().astype(int))
+    volume = TsdfVolume(
+        fuse.voxel_size,
+        fuse.trunc_voxel_multiplier,
+        fuse.depth_min,
+        fuse.depth_max,
+        fuse.block_resolution,
+        fuse.block_count,
+        fuse.device,
+    )
+    seconds = []
+    for i in picks:
+        start = time.perf_counter()
+        try:
+            frame = sequence[int(i)]
+        except InputError:
+            continue  # reported by the stages that read it
+        volume.integrate(frame.color, frame.depth, np.eye(4), frame.intrinsics)
+        seconds.append(time.perf_counter() - start)
+    return float(np.median(seconds)) if seconds else 0.0
+
+
+def seconds_per_step(
+    model: RegistrationModel, inputs: ModelInputs, pair: tuple[int, int], mcfg: ModelConfig, tcfg: TrainConfig
+) -> float:
+    """Seconds of one training step (forward, losses, backward) on ``train.batch_size`` copies of ``pair`` of
+    sequence 0 of ``inputs``, timed on a copy of ``model`` (a training forward moves BatchNorm's statistics)."""
+    probe = copy.deepcopy(model).train()
+    batch = inputs.batch([(0, *pair)] * max(tcfg.batch_size, 1), torch.device("cpu"))
+    start = time.perf_counter()
+    result = probe(*batch, stage="train", generator=torch.Generator().manual_seed(tcfg.seed))
+    render_losses(result, *batch, mcfg).total.backward()
+    return time.perf_counter() - start
+
+
+def candidate_gaps(longest: int, n_frames: int) -> list[int]:
+    """``longest``, its half, its quarter, ... down to 1 (each < n_frames), longest first."""
+    gaps, gap = [], max(1, min(int(longest), n_frames - 1))
+    while True:
+        gaps.append(gap)
+        if gap == 1:
+            return gaps
+        gap = max(1, gap // 2)

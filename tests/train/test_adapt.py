@@ -1,0 +1,86 @@
+"""The train stage's budget, measured pair gap, held-back pairs and adoption rule (``recon.train.adapt``/``budget``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from recon.check import GeometricCheck
+from recon.config import Config, FuseConfig, ModelConfig, TrainConfig
+from recon.model import RegistrationModel
+from recon.stages.checkpoints import SHIPPED_WEIGHTS
+from recon.synthetic import SyntheticConfig, render_sequence
+from recon.train.adapt import _initial_model, adoption_problem, overlapping_gap, training_model_config
+from recon.train.budget import candidate_gaps, frame_floor_seconds, seconds_per_step
+from recon.train.loop import ModelInputs, PairSampler, train
+from recon.types import Sequence
+
+SMALL = ModelConfig(image_height=48, image_width=64, encoder_width=16, subsets_test=50)
+
+
+def _room(pan_deg_per_frame: float = 0.0, n_frames: int = 40) -> Sequence:
+    config = SyntheticConfig(n_frames=n_frames, width=160, height=120, pan_deg_per_frame=pan_deg_per_frame)
+    return render_sequence(config).to_sequence()
+
+
+def test_candidate_gaps_halve_down_to_one_within_the_sequence() -> None:
+    assert candidate_gaps(20, 100) == [20, 10, 5, 2, 1]
+    assert candidate_gaps(20, 8) == [7, 3, 1]
+    assert candidate_gaps(1, 100) == [1]
+
+
+def test_the_frame_floor_is_measured_on_the_sequence_and_grows_with_the_fused_voxels() -> None:
+    sequence = _room(n_frames=6)
+    coarse = frame_floor_seconds(sequence, FuseConfig(voxel_size=0.05))
+    fine = frame_floor_seconds(sequence, FuseConfig(voxel_size=0.005))
+    assert 0 < coarse < fine
+
+
+def test_timing_a_step_leaves_the_weights_and_gradients_alone() -> None:
+    sequence = _room(n_frames=8)
+    torch.manual_seed(0)
+    model = RegistrationModel(SMALL)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    seconds = seconds_per_step(model, ModelInputs([sequence], 48, 64), (0, 4), SMALL, TrainConfig(batch_size=2))
+    assert seconds > 0
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert all(p.grad is None for p in model.parameters())
+
+
+def test_the_pair_gap_follows_how_fast_the_view_changes() -> None:
+    config = Config()
+    mcfg = training_model_config(config.model, SHIPPED_WEIGHTS)
+    model = _initial_model(mcfg, SHIPPED_WEIGHTS, 0)
+    check = GeometricCheck(config.register.check)
+    for pan, expected in ((0.0, 20), (4.0, 5)):  # 4 deg a frame: 20 frames apart the views share nothing
+        sequence = _room(pan)
+        inputs = ModelInputs([sequence], mcfg.image_height, mcfg.image_width)
+        gap, rates = overlapping_gap(model, sequence, inputs, config.train, check, 0)
+        assert gap == expected, rates
+        assert rates[str(gap)] >= 0.5 and all(rates[str(g)] < 0.5 for g in candidate_gaps(20, 40) if g > gap)
+
+
+def test_held_out_frames_are_never_in_a_training_pair() -> None:
+    sequence = _room(n_frames=30)
+    held = {(0, f) for f in (3, 8, 13, 20, 25)}
+    sampler = PairSampler([sequence], 5, 2, held_out=held)
+    triples = [t for _ in range(200) for t in sampler.sample(2, torch.Generator().manual_seed(len(held)))]
+    drawn = {(s, f) for s, i, j in triples for f in (i, j)}
+    assert drawn and not drawn & held
+    unrestricted = PairSampler([sequence], 5, 2).sample(64, torch.Generator().manual_seed(0))
+    assert {(s, f) for s, i, j in unrestricted for f in (i, j)} & held  # the same draws do use them
+
+
+def test_training_stops_at_its_time_budget(tmp_path: Path) -> None:
+    config = Config(model=SMALL, train=TrainConfig(steps=50, batch_size=1, frame_gap=4, device="cpu", val_every=0))
+    result = train([_room(n_frames=12)], config, tmp_path / "run", max_seconds=0.0)
+    assert result.steps == 1 and result.model_path.is_file()
+
+
+def test_adoption_needs_steps_a_lower_loss_and_no_lower_pass_rate() -> None:
+    before = {"total": 1.0, "check_pass_rate": 0.75}
+    assert adoption_problem(before, {"total": 0.9, "check_pass_rate": 0.75}, 20, 20, 0.02) == ""
+    assert "fitted the budget" in adoption_problem(before, {"total": 0.5, "check_pass_rate": 1.0}, 5, 20, 0.02)
+    assert "loss fell by 1.0%" in adoption_problem(before, {"total": 0.99, "check_pass_rate": 1.0}, 20, 20, 0.02)
+    assert "pass rate fell" in adoption_problem(before, {"total": 0.5, "check_pass_rate": 0.5}, 20, 20, 0.02)
