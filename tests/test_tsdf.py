@@ -55,3 +55,18 @@ def test_ray_cast_of_an_empty_volume_or_view_is_blank(sequence: SyntheticSequenc
     # Voxels need more observations than any voxel has: no surface.
     _, depth = volume.ray_cast(sequence.poses[HELD_OUT], sequence.intrinsics, sequence.depths[HELD_OUT], 100.0)
     assert not depth.any()
+
+
+def test_a_volume_without_colour_casts_the_same_depth(sequence: SyntheticSequence, volume: TsdfVolume) -> None:
+    geometry = TsdfVolume(0.01, 4.0, 0.1, 5.0, block_count=4000, color=False)
+    for k in range(len(sequence.poses)):
+        if k != HELD_OUT:
+            assert geometry.integrate(sequence.colors[k], sequence.depths[k], sequence.poses[k], sequence.intrinsics)
+    pose, frustum = sequence.poses[HELD_OUT], sequence.depths[HELD_OUT]
+    color, depth = geometry.ray_cast(pose, sequence.intrinsics, frustum, 1.0)
+    _, coloured_depth = volume.ray_cast(pose, sequence.intrinsics, frustum, 1.0)
+    assert depth.any() and not color.any()
+    np.testing.assert_array_equal(depth, coloured_depth)
+    mesh, coloured_mesh = geometry.extract_mesh(1.0).canonical(), volume.extract_mesh(1.0).canonical()
+    np.testing.assert_array_equal(mesh.vertices, coloured_mesh.vertices)
+    assert not mesh.colors.any() and coloured_mesh.colors.any()

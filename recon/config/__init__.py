@@ -3,7 +3,7 @@
 config = load_config([Path("configs/cpu.yaml")], ["register.keyframes.every=3"])
 """
 
-from recon.config.load import REMOVED, RENAMED, config_dict, load_config, refine_stages, to_yaml, validate
+from recon.config.load import REMOVED, RENAMED, config_dict, load_config, refine_stages, to_yaml, uses_color, validate
 from recon.config.schema import (
     PRECISIONS,
     REFINE_STAGES,
@@ -50,5 +50,6 @@ __all__ = [
     "load_config",
     "refine_stages",
     "to_yaml",
+    "uses_color",
     "validate",
 ]

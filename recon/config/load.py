@@ -181,6 +181,12 @@ def refine_stages(method: str) -> list[str]:
     return stages
 
 
+def uses_color(method: str) -> bool:
+    """Whether a refinement method (``refine_stages``) reads colour: ``hybrid`` (photometric term) and
+    ``colored-icp`` do; ``point-to-plane`` and ``icp`` use geometry only."""
+    return any(stage in ("hybrid", "colored-icp") for stage in refine_stages(method))
+
+
 def validate(config: Config) -> None:
     """ConfigError naming the first key whose value is out of range or malformed."""
     for key, ok, expected in _checks(config):

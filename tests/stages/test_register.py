@@ -175,16 +175,21 @@ def test_a_failed_base_method_uses_the_guess_and_reports_both_reasons(pair: tupl
     assert "no correspondences" in failed.result.reason and "motion guess" in failed.result.reason
 
 
+@pytest.mark.parametrize(("method", "colored"), [("point-to-plane", False), ("hybrid", True)])
 def test_the_model_tracks_a_near_guess_and_rejects_a_far_one(
-    pair: tuple[Frame, Frame, np.ndarray],
+    pair: tuple[Frame, Frame, np.ndarray], method: str, colored: bool
 ) -> None:
-    """Frame-to-model tracking: a pose 2 cm off is pulled to within 1 cm of the truth (point-to-plane odometry at
-    320 pixels against a model of one frame 8 cm away) and the frame joins the model; a guess 30 cm off moves
-    beyond the odometry's bounds, so the frame is neither tracked nor fused."""
+    """Frame-to-model tracking: a pose 2 cm off is pulled to within 1 cm of the truth (odometry at 320 pixels
+    against a model of one frame 8 cm away) and the frame joins the model; a guess 30 cm off moves beyond the
+    odometry's bounds, so the frame is neither tracked nor fused. The model keeps colour only for a method that
+    reads it."""
     frame_a, frame_b, truth = pair
-    tracker = ModelTracker(RegisterConfig())
+    config = RegisterConfig()
+    config.tracking.method = method
+    tracker = ModelTracker(config)
     tracker.restart(frame_a)
     assert tracker.volume is not None and tracker.volume.frames_integrated == 1
+    assert tracker.volume.color is colored
     assert tracker.track(frame_b, perturbed(truth, 0.3, 10.0)) is None
     assert tracker.volume.frames_integrated == 1
     tracked = tracker.track(frame_b, perturbed(truth, 0.02, 1.0))

@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from recon.config import RegisterConfig
+from recon.config import RegisterConfig, uses_color
 from recon.framecache import FrameGetter, valid_depth_pixels
 from recon.geometry import invert_pose, scale_motion
 from recon.odometry import refine_pose, subsample_frame
@@ -34,6 +34,8 @@ class ModelTracker:
         self.config = config
         self.volume: TsdfVolume | None = None
         self.pose = np.eye(4)
+        self.colored = uses_color(config.tracking.method)
+        """Whether the model stores colour: only where ``tracking.method`` reads it."""
 
     @property
     def mature(self) -> bool:
@@ -43,7 +45,9 @@ class ModelTracker:
     def restart(self, frame: Frame) -> None:
         """A new model holding only ``frame``, at the identity."""
         track = self.config.tracking
-        self.volume = TsdfVolume(track.voxel_size, track.trunc_voxel_multiplier, 0.0, self.config.refine.depth_max)
+        self.volume = TsdfVolume(
+            track.voxel_size, track.trunc_voxel_multiplier, 0.0, self.config.refine.depth_max, color=self.colored
+        )
         self.pose = np.eye(4)
         color, depth, intr = self._view(frame)
         self.volume.integrate(color, depth, self.pose, intr)
