@@ -67,6 +67,18 @@ LEARNED_ROWS: list[Row] = [
     ("learned: exact matching (inference)", "learned", {"matching_test": "full"}),
 ]
 
+HARD_SETS: list[tuple[str, str, range | None, tuple[int, ...], int]] = [
+    ("7-Scenes redkitchen 800-999", "7scenes-redkitchen", range(800, 1000), (20, 40, 60), 5),
+    ("sun3d-studyroom fragment-2", "sun3d-studyroom/fragment-2-rgbd-frames", None, (20, 40), 1),
+]
+"""``--hard``: (label, folder, frames, gaps, stride between pairs). SUN3D fragment-2 has 50 frames: no gap 60."""
+
+HARD_ROLL_DEG = 60.0
+"""``--hard``: each set again with frame b rolled in-plane by a seeded angle in [-60, 60] degrees."""
+
+HARD_ROWS: list[Row] = [*BASELINE_ROWS, LEARNED_ROWS[0], LEARNED_ROWS[1]]
+"""``--hard``: every registry method, the shipped and the untrained network (``--checkpoint`` adds a row)."""
+
 SUBSETS = (5, 10, 20, 50, 100, 200)
 """Paper Table 3: the number of random correspondence subsets at inference (80 correspondences each)."""
 
@@ -88,6 +100,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--checkpoint", type=Path, default=None, help="checkpoint option for the trained rows")
     parser.add_argument("--allow-missing", action="store_true", help="exit 0 even if some rows could not run")
     parser.add_argument(
+        "--hard", action="store_true", help="the hard pairs: gaps 20 / 40 / 60, each also rolled (HARD_SETS)"
+    )
+    parser.add_argument(
         "--color-registration", default="auto", help="as recon run's input.color_registration (auto, off, numbers)"
     )
     return parser.parse_args(argv)
@@ -95,7 +110,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def selected_rows(args: argparse.Namespace) -> list[Row]:
     rows = list(BASELINE_ROWS)
-    if not args.no_learned:
+    if args.hard:
+        rows = list(HARD_ROWS)
+        if args.checkpoint is not None:
+            rows.append(("learned (checkpoint)", "learned", {"checkpoint": str(args.checkpoint)}))
+    elif not args.no_learned:
         learned = LEARNED_ROWS + subset_rows()
         if args.checkpoint is not None:  # every row but the untrained one loads the checkpoint
             learned = [(label, name, _with_checkpoint(opts, args.checkpoint)) for label, name, opts in learned]
@@ -111,9 +130,18 @@ def _with_checkpoint(options: dict[str, Any], checkpoint: Path) -> dict[str, Any
 
 
 def run_dataset(
-    label: str, path: Path, frames: range | None, rows: list[Row], args: argparse.Namespace
+    label: str,
+    path: Path,
+    frames: range | None,
+    rows: list[Row],
+    args: argparse.Namespace,
+    plan: tuple[int, int, float] | None = None,
 ) -> dict[str, Any]:
-    """Evaluate every row on one dataset; rows that cannot be built land in ``not_run`` with the reason."""
+    """Evaluate every row on one dataset; rows that cannot be built land in ``not_run`` with the reason.
+
+    plan: (gap, stride, roll in degrees) of the pairs; None: ``args.gap``, ``args.stride``, no roll.
+    """
+    gap, stride, roll = plan if plan is not None else (args.gap, args.stride, 0.0)
     sequence, registration = apply_color_registration(
         recon.open_sequence(path), InputConfig(color_registration=args.color_registration)
     )
@@ -122,6 +150,9 @@ def run_dataset(
     results: dict[str, Any] = {
         "path": str(path),
         "frames": _frames_text(frames, len(sequence)),
+        "gap": gap,
+        "stride": stride,
+        "roll_deg": roll,
         "color_registration": registration,
         "rows": {},
     }
@@ -134,13 +165,24 @@ def run_dataset(
             print(f"[{label}] NOT RUN {row_label}: {exc}", file=sys.stderr)
             continue
         start = time.perf_counter()
-        evaluation = evaluate_pairs(
-            sequence, method, gap=args.gap, stride=args.stride, max_pairs=args.max_pairs, progress=_progress(row_label)
-        )
+        evaluation = evaluate_pairs(sequence, method, gap, stride, args.max_pairs, _progress(row_label), roll_deg=roll)
         print(f"[{label}] {row_label}: {_one_line(evaluation)} ({time.perf_counter() - start:.0f} s)", flush=True)
         results["rows"][row_label] = {"method": name, "options": options, **evaluation.as_dict()}
     results["not_run"] = not_run
     return results
+
+
+def _plans(args: argparse.Namespace) -> list[tuple[str, str, range | None, tuple[int, int, float] | None]]:
+    """(label, folder, frames, (gap, stride, roll) or None for the command line's) of every set to run."""
+    if not args.hard:
+        return [(label, folder, frames, None) for label, folder, frames in DATASETS]
+    rolled = f", rolled +-{HARD_ROLL_DEG:.0f} deg"
+    return [
+        (f"{label}, gap {gap}{rolled if roll else ''}", folder, frames, (gap, stride, roll))
+        for label, folder, frames, gaps, stride in HARD_SETS
+        for gap in gaps
+        for roll in (0.0, HARD_ROLL_DEG)
+    ]
 
 
 def _frames_text(frames: range | None, count: int) -> str:
@@ -166,7 +208,8 @@ def markdown(report: dict[str, Any]) -> str:
     """Per dataset: the methods table (Table 1 metrics and ablations) and the subsets table (Table 3)."""
     parts = [
         "# Pairwise registration benchmark\n\n",
-        f"Pairs {report['gap']} frames apart (stride {report['stride']}); accuracies in %, rotation in deg, "
+        f"Pairs {report['gap']} frames apart (stride {report['stride']}) unless a set says otherwise; accuracies in "
+        "%, rotation in deg, "
         "translation and chamfer in cm, median ms per pair, all in one run on "
         f"{report['machine']}. A failed pair counts as wrong in every accuracy.\n\n",
         f"{cpu_summary(report['cpu'])}\n\n",
@@ -202,10 +245,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(cpu_summary(report["cpu"]), flush=True)
     try:
-        for label, folder, frames in DATASETS:
+        for label, folder, frames, plan in _plans(args):
             if args.dataset.lower() not in label.lower():
                 continue
-            report["datasets"][label] = run_dataset(label, args.data / folder, frames, rows, args)
+            report["datasets"][label] = run_dataset(label, args.data / folder, frames, rows, args, plan)
     except ReconError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -1,8 +1,10 @@
 """The recipe of the shipped checkpoint (recon/weights/default.pt): cpu preset, seeded, no pose labels.
 
-Training data (no poses are read for the loss): 7-Scenes RedKitchen frames 0-799, SUN3D study room
-fragment 1, ICL-NUIM livingroom1. Validation (monitoring only, never used for the loss): RedKitchen
-frames 800-999, which the pairwise benchmark also evaluates on.
+Training data (no poses are read for the loss): every shared real sequence long enough for the pairs, less the
+frames the benchmarks evaluate on: 7-Scenes RedKitchen frames 0-799, SUN3D study room fragment 1, ICL-NUIM
+livingroom1 (TUM fr1/desk's 9 frames and open3d-samples' 5 are shorter than the pairs' gaps; SUN3D fragment 2
+and RedKitchen 800-999 are the held-out test frames). Validation (monitoring only, never used for the loss):
+RedKitchen frames 800-999. The gaps, augmentations and steps are the --set overrides of the README's recipe.
 
     .venv/bin/python pipelines/train_default/train.py --out /path/outside/the/repo
     cp /path/outside/the/repo/model.pt recon/weights/default.pt

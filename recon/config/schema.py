@@ -147,6 +147,14 @@ class TrainConfig:
     first of it, its half, its quarter, ... at which the starting model's pairs pass the geometric check."""
     gap_jitter: int = 0
     """Draw each pair's gap uniformly from [frame_gap - gap_jitter, frame_gap + gap_jitter]."""
+    roll_deg: float = 0.0
+    """Augmentation: view b of each pair rolled about its principal point by a uniform angle in [-roll_deg,
+    roll_deg] (an exact camera roll, ``recon.model.augment``), so the model sees large in-plane rotations."""
+    photometric: float = 0.0
+    """Augmentation: each view's brightness and contrast as the model sees it scaled by up to 1 +- this (the
+    losses compare the colours as recorded)."""
+    blur_probability: float = 0.0
+    """Augmentation: the chance that a view reaches the model blurred (Gaussian, sigma 1 pixel)."""
     seed: int = 0
     device: str = "auto"
     """``auto`` (CUDA when present), ``cpu`` or ``cuda[:N]``."""

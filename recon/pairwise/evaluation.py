@@ -24,12 +24,13 @@ from recon.evaluate import (
 )
 from recon.framecache import FrameCache
 from recon.geometry import backproject, relative_pose
+from recon.model.augment import roll_frame
 from recon.pairwise.base import PairwiseMethod, register_many
 from recon.types import Frame, PairResult, Sequence
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PairRecord", "PairsEvaluation", "evaluate_pairs", "format_summary_table", "gt_pairs"]
+__all__ = ["PairRecord", "PairsEvaluation", "evaluate_pairs", "format_summary_table", "gt_pairs", "pair_roll_deg"]
 
 CHAMFER_STRIDE = 4
 CHAMFER_MAX_POINTS = 20_000
@@ -111,12 +112,17 @@ def evaluate_pairs(
     max_pairs: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     batch_size: int = 1,
+    roll_deg: float = 0.0,
+    seed: int = 0,
 ) -> PairsEvaluation:
     """Register every pair of ``gt_pairs(sequence, gap, stride, max_pairs)`` with ``method`` and score it.
 
     Ground truth ``T_a_b = inv(T_world_a) @ T_world_b`` with a = frame i, b = frame j. Pairs go to the
     method ``batch_size`` at a time through ``register_many``. progress(done, total) is called after
-    each batch. Raises ReconError when the sequence has no ground truth or is shorter than ``gap``.
+    each batch. roll_deg > 0: frame b of each pair is rolled about its principal point by an angle drawn
+    uniformly from [-roll_deg, roll_deg] (``recon.model.augment.roll_frame``; the same angle for every method,
+    from ``seed`` and the pair), its ground truth composed with the roll. Raises ReconError when the sequence
+    has no ground truth or is shorter than ``gap``.
     """
     pairs = gt_pairs(sequence, gap, stride, max_pairs)
     # Pairs advance in i, so the frames from i to i + gap of a batch are all that is needed at once.
@@ -124,7 +130,7 @@ def evaluate_pairs(
     records: list[PairRecord] = []
     for start in range(0, len(pairs), max(batch_size, 1)):
         chunk = pairs[start : start + max(batch_size, 1)]
-        loaded = [(frames.require(i), frames.require(j)) for i, j in chunk]
+        loaded = [(frames.require(i), _rolled(frames.require(j), roll_deg, seed, i, j)) for i, j in chunk]
         results = register_many(method, loaded)
         for (i, j), (frame_a, frame_b), result in zip(chunk, loaded, results, strict=True):
             records.append(_score(i, j, frame_a, frame_b, result))
@@ -135,6 +141,15 @@ def evaluate_pairs(
     if failed:
         log.info("%s: %d of %d pairs failed (first: %s)", name, len(failed), len(records), failed[0].reason)
     return PairsEvaluation(method=name, sequence=sequence.name, gap=gap, records=records, summary=summarize(records))
+
+
+def pair_roll_deg(roll_deg: float, seed: int, i: int, j: int) -> float:
+    """The in-plane roll of pair (i, j)'s frame b in a rolled evaluation: uniform in [-roll_deg, roll_deg]."""
+    return float(np.random.default_rng([seed, i, j]).uniform(-roll_deg, roll_deg))
+
+
+def _rolled(frame_b: Frame, roll_deg: float, seed: int, i: int, j: int) -> Frame:
+    return roll_frame(frame_b, pair_roll_deg(roll_deg, seed, i, j)) if roll_deg > 0 else frame_b
 
 
 def summarize(records: list[PairRecord]) -> dict[str, float]:

@@ -28,6 +28,7 @@ from recon.errors import CheckpointError, ReconError
 from recon.geometry import relative_pose, rotation_angle_deg
 from recon.io.formats.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
+from recon.model.augment import blur, jitter_photometric, roll_views
 from recon.model.inputs import resize_frame, to_batch
 from recon.model.losses import render_losses
 from recon.model.network import stored_model_config
@@ -191,6 +192,33 @@ def validate(
     }
 
 
+def augment(
+    batch: tuple[torch.Tensor, ...], tcfg: TrainConfig, generator: torch.Generator
+) -> tuple[tuple[torch.Tensor, ...], tuple[torch.Tensor, ...]]:
+    """(the pair as the losses see it, the pair as the model sees it) under ``train``'s augmentations.
+
+    batch: (rgb_a, depth_a, K_a, rgb_b, depth_b, K_b). View b is rolled (``train.roll_deg``) for both, being a
+    different but exact view; brightness / contrast (``train.photometric``) and blur (``train.blur_probability``)
+    change only the model's input. Draws nothing from ``generator`` with every augmentation off.
+    """
+    rgb_a, depth_a, K_a, rgb_b, depth_b, K_b = batch
+    B = rgb_a.shape[0]
+    if tcfg.roll_deg > 0:
+        angles = tcfg.roll_deg * (2 * torch.rand(B, generator=generator) - 1)
+        rgb_b, depth_b = roll_views(rgb_b, depth_b, K_b, angles)
+    clean = (rgb_a, depth_a, K_a, rgb_b, depth_b, K_b)
+    seen_a, seen_b = rgb_a, rgb_b
+    if tcfg.photometric > 0:
+        seen_a, seen_b = (
+            jitter_photometric(seen_a, tcfg.photometric, generator),
+            jitter_photometric(seen_b, tcfg.photometric, generator),
+        )
+    if tcfg.blur_probability > 0:
+        seen_a = blur(seen_a, torch.rand(B, generator=generator) < tcfg.blur_probability)
+        seen_b = blur(seen_b, torch.rand(B, generator=generator) < tcfg.blur_probability)
+    return clean, (seen_a, depth_a, K_a, seen_b, depth_b, K_b)
+
+
 def _split_config(config: Config | TrainConfig, model_config: ModelConfig | None) -> tuple[ModelConfig, TrainConfig]:
     if isinstance(config, Config):
         return (model_config or config.model), config.train
@@ -278,8 +306,8 @@ def train(
                 save_checkpoint(ckpt_path, payload(step, with_optimizer=True))
                 break
         triples = sampler.sample(tcfg.batch_size, generator)
-        batch = frames.batch(triples, device)
-        result = model(*batch, stage="train", generator=generator)
+        batch, inputs = augment(frames.batch(triples, device), tcfg, generator)
+        result = model(*inputs, stage="train", generator=generator)
         losses = render_losses(result, *batch, mcfg)
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()

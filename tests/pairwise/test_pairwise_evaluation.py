@@ -8,7 +8,7 @@ import pytest
 from recon.errors import ReconError
 from recon.geometry import invert_pose, make_pose, so3_exp
 from recon.pairwise import make_method
-from recon.pairwise.evaluation import evaluate_pairs, format_summary_table, gt_pairs
+from recon.pairwise.evaluation import evaluate_pairs, format_summary_table, gt_pairs, pair_roll_deg
 from recon.types import Frame, Intrinsics, PairResult, Sequence, Trajectory
 
 INTRINSICS = Intrinsics(10.0, 10.0, 4.0, 4.0, 8, 8)
@@ -129,3 +129,29 @@ def test_summary_table_has_one_row_per_method() -> None:
     lines = table.strip().splitlines()
     assert len(lines) == 4 and lines[0].startswith("| method |")
     assert lines[2].startswith("| identity |") and "| 42.0 |" in lines[3]
+
+
+class _Fixed:
+    """Answers one pose for every pair."""
+
+    name = "fixed"
+
+    def __init__(self, T: np.ndarray) -> None:
+        self.T = T
+
+    def register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+        return PairResult(T_a_b=self.T, success=True, confidence=1.0)
+
+
+def test_a_rolled_evaluation_rolls_frame_b_with_its_ground_truth() -> None:
+    sequence = _sequence(7)
+    # A method that sees the rolled frame b and its composed ground truth is exact ...
+    exact = evaluate_pairs(sequence, _OracleFailingOn(set()), gap=2, roll_deg=60.0)
+    assert exact.summary["rot_median"] == pytest.approx(0.0, abs=1e-5)
+    # ... and the unrolled relative pose is off by each pair's roll, seeded, within +-60 degrees.
+    blind = evaluate_pairs(sequence, _Fixed(STEP @ STEP), gap=2, roll_deg=60.0)
+    rolls = [abs(pair_roll_deg(60.0, 0, r.i, r.j)) for r in blind.records]
+    np.testing.assert_allclose([r.rot_err_deg for r in blind.records], rolls, atol=1e-4)
+    assert all(0 < roll <= 60 for roll in rolls) and len(set(rolls)) == len(rolls)
+    unrolled = evaluate_pairs(sequence, _Fixed(STEP @ STEP), gap=2)  # the same pose is exact without the roll
+    assert unrolled.summary["rot_median"] == pytest.approx(0.0, abs=1e-5)

@@ -14,7 +14,7 @@ from recon.errors import ReconError
 from recon.io.formats.checkpoint import load_checkpoint
 from recon.model import RegistrationModel
 from recon.synthetic import SyntheticConfig, render_sequence
-from recon.train.loop import _validation_pairs, train, validate
+from recon.train.loop import ModelInputs, _validation_pairs, augment, train, validate
 from recon.types import Sequence
 
 MODEL = ModelConfig(image_height=48, image_width=64, encoder_width=16, subsets_test=50)
@@ -85,3 +85,17 @@ def test_fine_tuning_records_its_lineage(sequence: Sequence, tmp_path: Path) -> 
     # A resumed fine-tuning run keeps the record.
     third = train([sequence], _config(3, lr=1e-4), tmp_path / "second", init_checkpoint=first.model_path)
     assert load_checkpoint(third.model_path)["init"]["path"] == str(first.model_path)
+
+
+def test_augmentations_roll_both_copies_of_b_and_jitter_only_what_the_model_sees() -> None:
+    sequence = render_sequence(SyntheticConfig(n_frames=6, width=160, height=120)).to_sequence()
+    batch = ModelInputs([sequence], 48, 64).batch([(0, 0, 3), (0, 1, 4)], torch.device("cpu"))
+    generator = torch.Generator().manual_seed(0)
+    state = generator.get_state()
+    clean, seen = augment(batch, TrainConfig(), generator)
+    assert all(c is b and s is b for c, s, b in zip(clean, seen, batch, strict=True))
+    assert torch.equal(generator.get_state(), state)  # nothing drawn: runs without augmentation are unchanged
+    clean, seen = augment(batch, TrainConfig(roll_deg=60.0, photometric=0.3, blur_probability=1.0), generator)
+    assert torch.equal(clean[0], batch[0]) and torch.equal(clean[1], batch[1])  # view a as recorded
+    assert not torch.equal(clean[4], batch[4]) and torch.equal(seen[4], clean[4])  # b rolled for both
+    assert not torch.equal(seen[0], clean[0]) and not torch.equal(seen[3], clean[3])  # colours: the model's only
