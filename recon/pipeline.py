@@ -53,7 +53,7 @@ __all__ = ["STAGES", "RunResult", "StageProgress", "StageRecord", "run_pipeline"
 logger = logging.getLogger(__name__)
 
 STAGES = ("train", "register", "loops", "optimize", "fuse", "export")
-STAGE_VERSION = 2
+STAGE_VERSION = 3
 """Part of every fingerprint: bump when a stage's algorithm or stored layout changes, so old runs recompute."""
 
 StageProgress = Callable[[str, int, int], None]
@@ -276,7 +276,12 @@ class _Run:
     def _compute_register(self) -> RegisterResult:
         frames = self._frames()
         result = register_sequence(
-            frames, self.sequence.timestamps, self.base_method(), self.config.register, self._stage_progress("register")
+            frames,
+            self.sequence.timestamps,
+            self.base_method(),
+            self.config.register,
+            self._stage_progress("register"),
+            fallback=checkpoints.make_fallback_method(self.config),
         )
         name = self.sequence.source or self.sequence.name
         if len(result.keyframes) == 0:

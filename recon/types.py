@@ -271,7 +271,8 @@ class Edge:
     information: (6, 6) float64, ordered (rotation, translation), for a perturbation on the left of ``T_i_j``.
     kind: one of ``EDGE_KINDS``. How it was measured (unmeasured for bridges and edges read from a file):
     refined (the Open3D refinement was accepted), confidence in [0, 1], overlap (fraction of j's depth agreeing
-    with i's under ``T_i_j``, in [0, 1]) and residual (median depth disagreement, metres).
+    with i's under ``T_i_j``, in [0, 1]), residual (median depth disagreement, metres) and method (whose pose it
+    is: a pairwise method's name or ``motion guess``; '' where unmeasured).
     """
 
     i: int
@@ -283,6 +284,7 @@ class Edge:
     confidence: float = 0.0
     overlap: float = 0.0
     residual: float = float("nan")
+    method: str = ""
 
     def __post_init__(self) -> None:
         self.i, self.j = int(self.i), int(self.j)

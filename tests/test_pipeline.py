@@ -142,7 +142,7 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     html = (out / "report.html").read_text()
     assert "data:image/png;base64," in html and "ATE" in html.upper()
     assert read_json(out / "report.json")["train"] == {"skipped": True, "reason": "train.steps=0"}
-    assert (out / "config.yaml").read_text().count("method: sift-refit") == 1
+    assert load_config([out / "config.yaml"]).register.method == "sift-refit"  # the run's config, reloadable
 
 
 def test_rerun_skips_every_stage_and_changes_nothing(small_run: Path, small_seq: Path, tmp_path: Path) -> None:
@@ -278,7 +278,8 @@ def test_blank_depth_and_a_textureless_keyframe_are_bridged_and_reported(tmp_pat
     sequence, colors, depths = memory_sequence(40)
     depths[18:23] = 0  # no depth: keyframe 20 moves to 23
     colors[30] = 128  # a textureless keyframe: SIFT finds nothing, so its pairs fail
-    every5 = ["register.keyframes.every=5", "register.skip_edges=true"]  # the schedule this scenario is built on
+    # the schedule this scenario is built on
+    every5 = ["register.keyframes.policy=every_n", "register.keyframes.every=5", "register.skip_edges=true"]
     result = run_pipeline(sequence, tmp_path / "run", config(*REPRODUCIBLE, *every5))
     failures = result.report["failures"]
     kinds = {f["kind"] for f in failures}
@@ -331,7 +332,8 @@ def test_lost_tracking_splits_into_segments_and_reconstructs_the_largest(tmp_pat
     sequence = dataclasses.replace(
         first, timestamps=timestamps, load=lambda i: (colors[i], depths[i]), ground_truth=None, ground_truth_index=None
     )
-    overrides = [*REPRODUCIBLE, "register.lost_after_frames=3", "register.keyframes.every=5"]
+    every5 = ["register.keyframes.policy=every_n", "register.keyframes.every=5"]
+    overrides = [*REPRODUCIBLE, "register.lost_after_frames=3", *every5]
     result = run_pipeline(sequence, tmp_path / "run", config(*overrides))
     report = result.report
     assert report["summary"]["segments"] == 2 and report["summary"]["main_segment"] == 0

@@ -269,15 +269,18 @@ class LoopConfig:
 class KeyframeConfig:
     """``register.keyframes``: which frames are keyframes."""
 
-    policy: Literal["every_n", "motion"] = "every_n"
-    """``every_n``: every ``every``-th frame; ``motion``: a new keyframe when the motion tracked by RGB-D odometry
+    policy: Literal["adaptive", "every_n", "motion"] = "adaptive"
+    """``adaptive``: the frames between keyframes follow the motion of the last registered keyframe pair: the most
+    (up to ``every``) that keep it within ``translation`` / ``rotation_deg``, halved after a failed pair, so that
+    30 fps video keeps every ``every``-th frame and a recording of far-apart frames is registered frame to frame;
+    ``every_n``: every ``every``-th frame; ``motion``: a new keyframe when the motion tracked by RGB-D odometry
     since the last one exceeds ``translation`` / ``rotation_deg`` or its depth overlap drops below ``min_overlap``."""
     every: int = 5
-    """``every_n``: frames between keyframes."""
-    translation: float = 0.08
-    """``motion``: metres of camera motion since the last keyframe that start a new one."""
-    rotation_deg: float = 8.0
-    """``motion``: degrees of rotation since the last keyframe that start a new one."""
+    """``every_n``: frames between keyframes; ``adaptive``: the most frames between keyframes."""
+    translation: float = 0.10
+    """``adaptive``, ``motion``: the most camera motion between keyframes, metres."""
+    rotation_deg: float = 10.0
+    """``adaptive``, ``motion``: the most rotation between keyframes, degrees."""
     min_overlap: float = 0.6
     """``motion``: a frame whose depth overlap with the last keyframe falls below this starts a new one."""
     max_gap: int = 30
@@ -335,6 +338,10 @@ class RefineConfig:
     """... and it moves the initial pose by at most this many metres ..."""
     max_rotation_deg: float = 5.0
     """... and at most this many degrees."""
+    wide: bool = True
+    """Pairwise poses (not tracking): a refinement that moves the pose beyond ``max_translation`` /
+    ``max_rotation_deg`` is still taken when the geometric check passes after it (a wide-baseline pair whose first
+    pose was far off); else the unrefined pose is checked. Off: such a move is rejected."""
     guess_max_translation: float = 0.3
     """Where the base method's pose fails, the motion guess (constant velocity; the identity at a segment's start)
     is refined instead and may move this many metres (the geometric check then judges the result) ..."""
@@ -414,6 +421,9 @@ class RegisterConfig:
     checkpoint: str = ""
     """``learned`` only: a ``model.pt`` path; empty = the train stage's adapted model, or the shipped weights
     when ``train.steps=0``; ``random-init`` = the untrained network (seed ``model.seed``)."""
+    fallback_method: str = "sift-refit"
+    """A second pairwise method (``recon.pairwise``) for the keyframe pairs whose first pose is not both refined and
+    passing the check, before the motion guess and the bridge; '' = none. Each edge names its winner."""
     skip_edges: bool = True
     """Also register keyframes k and k + 2 (judged by the robust solver like loops; rescue a blurred keyframe)."""
     lost_after_frames: int = 60

@@ -2,8 +2,10 @@
 
 ``RefinedRegistration`` is what the register and loops stages register pairs with: the base method's pose, refined
 (``recon.odometry.refine_pose``, ``register.refine``) and judged by the one geometric check (``recon.check``,
-``register.check``); where that fails, a caller's motion guess is refined and judged instead. Every edge gets
-``edge_information`` with the ``register.noise`` sigmas, so odometry and loop edges share one noise model.
+``register.check``); where that fails, a fallback pairwise method's pose (the register stage's cascade,
+``register.fallback_method``), then a caller's motion guess, is refined and judged instead. Each estimate names the
+method whose pose won. Every edge gets ``edge_information`` with the ``register.noise`` sigmas, so odometry and loop
+edges share one noise model.
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ class EdgeEstimate:
     refining the caller's initial guess. overlap: depth overlap (fraction of b's depth agreeing with a's)
     under the final pose, in [0, 1]; residual: median depth disagreement, metres (the geometric check's, so a
     caller such as loop verification never checks twice). base_confidence: the base method's. refine_fitness:
-    the refinement's inlier fraction (NaN when not run).
+    the refinement's inlier fraction (NaN when not run). method: whose pose won (the base or fallback method's
+    name, or ``motion guess``; '' when the pair failed).
     """
 
     result: PairResult
@@ -59,6 +62,7 @@ class EdgeEstimate:
     base_confidence: float = 0.0
     refine_fitness: float = float("nan")
     refine_reason: str = ""
+    method: str = ""
 
     @property
     def success(self) -> bool:
@@ -77,8 +81,10 @@ class RefinedRegistration(PairwiseMethodBase):
 
     name = "refined"
 
-    def __init__(self, base: PairwiseMethod, config: RegisterConfig) -> None:
+    def __init__(self, base: PairwiseMethod, config: RegisterConfig, fallback: PairwiseMethod | None = None) -> None:
         self.base = base
+        self.fallback = fallback
+        """Registers a pair whose base pose fails (before the caller's guess is tried); None: no fallback."""
         self.config = config
         self.check = GeometricCheck(config.check)
         self.clouds = CloudCache()
@@ -101,19 +107,29 @@ class RefinedRegistration(PairwiseMethodBase):
         return [self._finish(a, b, r, g) for (a, b), r, g in zip(pairs, bases, guesses, strict=True)]
 
     def _finish(self, frame_a: Frame, frame_b: Frame, base: PairResult, guess: np.ndarray | None) -> EdgeEstimate:
-        """Refine and check the base method's pose; where that fails, refine and check ``guess`` instead.
+        """Refine and check the base method's pose; where that fails, the fallback method's, then ``guess``.
 
-        The base pose is refined within the tight ``refine.max_*`` bounds (it should already be close). When
-        its refinement is rejected, or its pose fails the geometric check, and a guess is given, the guess is
-        refined within the looser ``refine.guess_max_*`` bounds (a motion guess can be several centimetres
-        off) and, when accepted and it passes the check, used instead (``fallback``).
+        A method's pose is refined within the tight ``refine.max_*`` bounds (it should already be close), or, with
+        ``refine.wide``, by as much as the refinement goes when the pose after it passes the geometric check (else
+        the unrefined pose is checked). Where the base pose is not both refined and passing, the fallback method's
+        pose (when there is one) is tried the same way and wins when it does better. Where that fails too and a guess
+        is given, the guess is refined within the looser ``refine.guess_max_*`` bounds (a motion guess can be several
+        centimetres off) and, when accepted and it passes the check, used instead (``fallback``).
         """
         start = time.perf_counter()
         cfg = self.config
         first = self._attempt(frame_a, frame_b, base.T_a_b if base.success else None, False)
-        best, second = first, None
-        if guess is not None and cfg.refine.enabled and not (first.passed and first.refined):
+        first.method, first.confidence = getattr(self.base, "name", "method"), float(base.confidence)
+        best, second, again = first, None, None
+        if self.fallback is not None and not (first.passed and first.refined):
+            other = register_many(self.fallback, [(frame_a, frame_b)])[0]
+            again = self._attempt(frame_a, frame_b, other.T_a_b if other.success else None, False)
+            again.method, again.confidence = getattr(self.fallback, "name", "fallback"), float(other.confidence)
+            if again.passed and (again.refined or not first.passed):
+                best = again
+        if guess is not None and cfg.refine.enabled and not (best.passed and best.refined):
             second = self._attempt(frame_a, frame_b, guess, True)
+            second.method = "motion guess"
             if second.passed and second.refined:
                 best = second
         extra = {
@@ -126,6 +142,8 @@ class RefinedRegistration(PairwiseMethodBase):
             reason = (base.reason or "registration failed") if best.T is None else best.check_reason
             if first.refine_reason and best.T is not None:
                 reason += f"; {first.refine_reason}"
+            if again is not None:
+                reason += f"; {again.method}: {again.refine_reason or again.check_reason or 'registration failed'}"
             if second is not None:
                 reason += f"; from the motion guess: {second.refine_reason or second.check_reason}"
             return EdgeEstimate(
@@ -143,7 +161,7 @@ class RefinedRegistration(PairwiseMethodBase):
                 residual=ov.residual,
                 **extra,
             )
-        confidence = best.fitness if best.refined else float(base.confidence)
+        confidence = best.fitness if best.refined else best.confidence
         result = PairResult(
             T_a_b=T,
             success=True,
@@ -151,7 +169,7 @@ class RefinedRegistration(PairwiseMethodBase):
             information=info,
             seconds=base.seconds + time.perf_counter() - start,
         )
-        return EdgeEstimate(result, best.refined, best.from_guess, ov.overlap, ov.residual, **extra)
+        return EdgeEstimate(result, best.refined, best.from_guess, ov.overlap, ov.residual, **extra, method=best.method)
 
     def _attempt(self, frame_a: Frame, frame_b: Frame, start_pose: np.ndarray | None, from_guess: bool) -> _Attempt:
         """Refine ``start_pose`` (when refinement is on) and run the geometric check on the result."""
@@ -163,17 +181,37 @@ class RefinedRegistration(PairwiseMethodBase):
         if cfg.refine.enabled:
             refine = cfg.refine
             bounds = (refine.guess_max_translation, refine.guess_max_rotation_deg) if from_guess else None
-            ref = refine_pose(frame_a, frame_b, T, refine, bounds=bounds, clouds=self.clouds)
+            wide = refine.wide and not from_guess
+            ref = refine_pose(
+                frame_a, frame_b, T, refine, bounds=(np.inf, np.inf) if wide else bounds, clouds=self.clouds
+            )
             out.fitness, out.refine_reason = ref.fitness, ref.reason
-            if ref.accepted:
+            if (
+                ref.accepted
+                and wide
+                and (ref.moved_m > refine.max_translation or ref.moved_deg > refine.max_rotation_deg)
+            ):
+                if self._judge(out, frame_a, frame_b, ref.T_a_b):  # a wide move stands on the check alone
+                    out.refined = True
+                    return out
+                out.refine_reason = (
+                    f"refinement moved {ref.moved_m:.3f} m / {ref.moved_deg:.2f} deg and failed the check after it "
+                    f"({out.check_reason})"
+                )
+            elif ref.accepted:
                 T, out.refined = ref.T_a_b, True
             elif from_guess:
                 return out  # an unrefined guess is no measurement
+        self._judge(out, frame_a, frame_b, T)
+        return out
+
+    def _judge(self, out: _Attempt, frame_a: Frame, frame_b: Frame, T: np.ndarray) -> bool:
+        """Run the geometric check on ``T`` into ``out``; whether it passed."""
         out.T = T
         ov, out.check_reason = self.check(frame_a, frame_b, T)
         out.agreement, out.overlap, out.residual = ov, ov.overlap, ov.residual
         out.passed = not out.check_reason
-        return out
+        return out.passed
 
 
 @dataclass
@@ -190,3 +228,5 @@ class _Attempt:
     agreement: OverlapResult | None = None
     overlap: float = 0.0
     residual: float = float("nan")
+    method: str = ""
+    confidence: float = 0.0

@@ -77,6 +77,21 @@ def make_base_method(config: Config, kind: str, path: Path | None) -> PairwiseMe
     return make_method("learned", checkpoint=path, num_threads=threads, **_model_options(model))
 
 
+def make_fallback_method(config: Config) -> PairwiseMethod | None:
+    """The ``register.fallback_method`` pairwise method, or None ('' or the same as ``register.method``). A
+    ``learned`` fallback loads ``register.checkpoint`` or the shipped weights (never the train stage's)."""
+    name = config.register.fallback_method
+    if not name or name == config.register.method:
+        return None
+    if name != "learned":
+        from recon.pairwise import make_method
+
+        return make_method(name)
+    kind = "random-init" if config.register.checkpoint == "random-init" else "file"
+    path = Path(config.register.checkpoint) if config.register.checkpoint not in ("", "random-init") else None
+    return make_base_method(config, kind, path if path is not None else SHIPPED_WEIGHTS)
+
+
 def file_fingerprint(path: Path) -> str:
     """SHA-256 of a checkpoint file, or a marker naming it when it is missing (loading it then fails clearly)."""
     return sha256_file(path) if path.is_file() else f"missing:{path}"

@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from recon.config import RefineConfig, RegisterConfig, TrackingConfig, refine_stages
+from recon.config import KeyframeConfig, RefineConfig, RegisterConfig, TrackingConfig, refine_stages
 from recon.errors import ConfigError
 from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp
 from recon.odometry import pair_depth_max, refine_pose
@@ -24,6 +24,8 @@ from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, PairResult
 
 GAP = 4  # frames between the two frames of a pair (about 8 cm and 3 deg of motion)
+EVERY_5 = KeyframeConfig(policy="every_n", every=5)
+"""The keyframe schedule the model-tracking scenarios are written for."""
 
 
 @pytest.fixture(scope="module")
@@ -137,19 +139,60 @@ class _Fixed(PairwiseMethodBase):
 
 
 def test_a_wrong_base_pose_falls_back_to_refining_the_motion_guess(pair: tuple[Frame, Frame, np.ndarray]) -> None:
-    """The base pose is 15 cm off: its refinement moves too far (rejected) and the unrefined pose fails the
-    depth check. Refining the motion guess (the identity here, 8 cm off) succeeds and is used."""
+    """The base pose is 15 cm off and refinement moves beyond the 5 cm / 5 deg cap: without ``refine.wide`` that
+    is rejected and the unrefined pose fails the depth check; refining the motion guess (the identity here,
+    8 cm off) succeeds and is used."""
     frame_a, frame_b, truth = pair
     wrong = perturbed(truth, 0.15, 8.0)
-    method = RefinedRegistration(_Fixed(wrong), RegisterConfig(refine=RefineConfig(method="hybrid+icp")))
+    capped = RegisterConfig(refine=RefineConfig(method="hybrid+icp", wide=False))
+    method = RefinedRegistration(_Fixed(wrong), capped)
     without_guess = method.estimate_many([(frame_a, frame_b)])[0]
     assert not without_guess.success
     with_guess = method.estimate_many([(frame_a, frame_b)], [np.eye(4)])[0]
     assert with_guess.success, with_guess.result.reason
-    assert with_guess.refined and with_guess.fallback
+    assert with_guess.refined and with_guess.fallback and with_guess.method == "motion guess"
     metres, degrees = pose_error(with_guess.result.T_a_b, truth)
     assert metres < 0.006 and degrees < 0.3
     assert np.linalg.eigvalsh(with_guess.result.information)[0] > 0
+
+
+def test_a_wide_refinement_stands_on_the_check_after_it(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """With ``refine.wide`` (the default) the same 15 cm move is taken because the pose after it passes the check;
+    a move that ends where the depth disagrees is not, and the unrefined pose is judged instead."""
+    frame_a, frame_b, truth = pair
+    wide = RegisterConfig(refine=RefineConfig(method="hybrid+icp"))
+    estimate = RefinedRegistration(_Fixed(perturbed(truth, 0.15, 8.0)), wide).estimate_many([(frame_a, frame_b)])[0]
+    assert estimate.success and estimate.refined and not estimate.fallback and estimate.method == "fixed"
+    metres, degrees = pose_error(estimate.result.T_a_b, truth)
+    assert metres < 0.006 and degrees < 0.3
+    hopeless = RefinedRegistration(_Fixed(perturbed(truth, 1.0, 60.0)), wide).estimate_many([(frame_a, frame_b)])[0]
+    assert not hopeless.success and "geometric check" in hopeless.result.reason
+
+
+class _Named(_Fixed):
+    def __init__(self, name: str, T: np.ndarray, success: bool = True) -> None:
+        super().__init__(T, success)
+        self.name = name
+
+
+def test_the_fallback_method_comes_before_the_guess_and_names_the_winner(
+    pair: tuple[Frame, Frame, np.ndarray],
+) -> None:
+    frame_a, frame_b, truth = pair
+    config = RegisterConfig()
+    failing, good = _Named("first", np.eye(4), success=False), _Named("second", perturbed(truth, 0.01, 0.5))
+    estimate = RefinedRegistration(failing, config, fallback=good).estimate_many([(frame_a, frame_b)], [np.eye(4)])[0]
+    assert estimate.success and estimate.method == "second" and not estimate.fallback
+    assert pose_error(estimate.result.T_a_b, truth)[0] < 0.004
+    # Both methods failing: the motion guess wins, and the reason of each is kept on the way.
+    both = RefinedRegistration(failing, config, fallback=_Named("third", np.eye(4), success=False))
+    estimate = both.estimate_many([(frame_a, frame_b)], [np.eye(4)])[0]
+    assert estimate.success and estimate.method == "motion guess"
+    lost = both.estimate_many([(frame_a, frame_b)])[0]
+    assert not lost.success and "third: registration failed" in lost.result.reason
+    # The fallback is not asked when the first method's pose is refined and passes.
+    kept = RefinedRegistration(good, config, fallback=failing).estimate_many([(frame_a, frame_b)])[0]
+    assert kept.method == "second"
 
 
 def test_a_good_base_pose_is_kept_and_the_guess_not_used(pair: tuple[Frame, Frame, np.ndarray]) -> None:
@@ -241,7 +284,7 @@ def test_a_young_model_tracks_but_its_poses_are_not_used(noisy_room: SyntheticSe
     """Until the model holds ``tracking.min_frames`` frames, edges stay frame to frame and the frames between are
     left to interpolation; from then on the model's poses are used."""
     seq = noisy_room.to_sequence()
-    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=10))
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=10), keyframes=EVERY_5)
     result = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
     # The model holds keyframe 0 and frames 1-4 when keyframe 5 is tracked, frames 0-9 at keyframe 10.
     assert result.counts["model_tracked"] == len([k for k in result.keyframes if k >= 10])
@@ -252,7 +295,7 @@ def test_odometry_for_the_frames_between_keeps_the_models_poses(noisy_room: Synt
     """``intermediate=odometry`` tracks only the frames the model left: those before the model is used get
     frame-to-keyframe odometry, the model-tracked ones keep the model's pose."""
     seq = noisy_room.to_sequence()
-    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=10))
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=10), keyframes=EVERY_5)
     model_only = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
     both = register_sequence(
         seq.__getitem__, seq.timestamps, make_method("identity"), replace(config, intermediate="odometry")

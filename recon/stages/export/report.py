@@ -5,7 +5,8 @@ report.json is the same for the same stage results, except its ``invocation`` se
 were cached this time, peak memory, the machine). Sections: ``summary`` (counts of frames, keyframes, edges,
 loops, mesh size, throughput), ``timings`` (compute seconds per stage), ``metrics`` and ``depth_check`` (the
 export stage's), ``loops`` (one row per loop candidate), ``failures``, ``color_registration``, ``segments``,
-``edges`` (per edge kind), ``train``. report.html shows them, with the mesh views and plots of
+``edges`` (per edge kind: counts, overlap, the methods whose poses won), ``keyframe_edges`` (each keyframe edge's
+i, j, kind and winning method), ``train``. report.html shows them, with the mesh views and plots of
 ``recon.stages.export.figures`` (``write_report``'s ``pictures``).
 """
 
@@ -106,6 +107,7 @@ def build_report(
         "undistortion": prepared.undistortion,
         "segments": optimized.segments,
         "edges": _edge_summary(register),
+        "keyframe_edges": [{"i": e.i, "j": e.j, "kind": e.kind, "method": e.method or e.kind} for e in register.edges],
         "train": _train_report(results.get("train"), train_skipped),
         "invocation": {
             "stages": {s.name: {"status": s.status, "wall_s": s.wall_seconds} for s in stages},
@@ -168,7 +170,8 @@ def _fuse_failures(fuse_stats: dict[str, Any], reported: list[dict[str, Any]]) -
 
 
 def _edge_summary(register: RegisterResult) -> dict[str, Any]:
-    """Per kind: count, refined count, and the depth overlap (``quality`` min / median) of the keyframe edges."""
+    """Per kind: count, refined count, the depth overlap (``quality`` min / median) of the keyframe edges, and how
+    many edges each method's pose won (``methods``)."""
     out: dict[str, Any] = {}
     for kind in ("odometry", "skip", "bridge"):
         edges = [e for e in register.edges if e.kind == kind]
@@ -176,6 +179,8 @@ def _edge_summary(register: RegisterResult) -> dict[str, Any]:
         if edges and kind != "bridge":
             quality = np.array([e.overlap for e in edges])
             row.update(quality_min=float(quality.min()), quality_median=float(np.median(quality)))
+            methods = [e.method for e in edges if e.method]
+            row["methods"] = {m: methods.count(m) for m in sorted(set(methods))}
         row["failed"] = int(register.counts.get(f"{kind}_failed", 0))
         out[kind] = row
     return out

@@ -72,6 +72,8 @@ class _Verdict:
     residual: float = float("nan")
     problem: str = ""
     """Why the pose fails the check ('' when it passes, or when the method checked it)."""
+    method: str = ""
+    """Whose pose it is (``RefinedRegistration``'s ``EdgeEstimate.method``; '' for another method)."""
 
 
 def verify_candidates(
@@ -147,7 +149,7 @@ def _register_batch(
         for k, cand in enumerate(batch):
             pose_i, pose_j = lookup(cand.i), lookup(cand.j)
             inits[k] = relative_pose(pose_i, pose_j) if pose_i is not None and pose_j is not None else None
-    return [_Verdict(e.result, None, e.overlap, e.residual) for e in estimate_many(pairs, inits)]
+    return [_Verdict(e.result, None, e.overlap, e.residual, method=e.method) for e in estimate_many(pairs, inits)]
 
 
 def _loop_edge(
@@ -183,6 +185,7 @@ def _loop_edge(
         confidence=float(result.confidence),
         overlap=verdict.overlap_fraction,
         residual=verdict.residual,
+        method=verdict.method,
         accepted=not failed,
         reason="; ".join(failed),
         source=cand.source,

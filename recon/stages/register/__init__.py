@@ -1,7 +1,8 @@
 """The register stage: keyframes, pairwise edges between them, and the motion of the frames in between.
 
-``register_sequence`` picks keyframes (``keyframes.KeyframeSelector``: every N frames, or when the motion tracked by
-RGB-D odometry since the last one is large enough), registers each keyframe to the previous one (and, optionally, to
+``register_sequence`` picks keyframes (``keyframes.KeyframeSelector``: by default at a spacing that follows the
+motion measured by the last keyframe pair; or every N frames, or when the motion tracked by RGB-D odometry since the
+last one is large enough), registers each keyframe to the previous one (and, optionally, to
 the one before that: skip edges) with a pairwise method wrapped in ``recon.pairwise.refined.RefinedRegistration``
 (Open3D refinement, the geometric check; where the base pose fails, the constant-velocity guess refined instead), and
 chains them (``builder.GraphBuilder``). A pair that fails is bridged by a weak constant-velocity edge; a long run of
@@ -45,23 +46,28 @@ def register_sequence(
     method: PairwiseMethod,
     config: RegisterConfig,
     progress: ProgressCallback | None = None,
+    fallback: PairwiseMethod | None = None,
 ) -> RegisterResult:
     """Keyframes, edges between them and initial poses for a sequence of ``len(timestamps)`` frames.
 
     frames: frame index -> ``Frame`` (None where unreadable); called in increasing order except for the
     keyframes re-read by ``intermediate="odometry"``, so a small LRU cache (``FrameCache``) decodes each
     frame once. timestamps: (N,) seconds. method: the base pairwise method (wrapped in
-    ``RefinedRegistration`` here). Raises nothing for bad frames: they are reported in ``failures``;
-    ``keyframes`` is empty when no frame has usable depth (the caller decides whether that is an error).
+    ``RefinedRegistration`` here, with ``fallback`` for the pairs whose first pose fails). Raises nothing for bad
+    frames: they are reported in ``failures``; ``keyframes`` is empty when no frame has usable depth (the caller
+    decides whether that is an error).
     """
     start = time.perf_counter()
     n = len(timestamps)
-    refined = RefinedRegistration(method, config)
+    refined = RefinedRegistration(method, config, fallback)
     selector = KeyframeSelector(frames, n, config)
     track_model = config.tracking.enabled and config.refine.enabled and n >= config.tracking.min_sequence_frames
     builder = GraphBuilder(refined, config, frames, track_model)
     for f, frame in selector:
         builder.add(f, frame)
+        if builder.last_pair is not None:
+            selector.observe(*builder.last_pair)
+            builder.last_pair = None
         if progress is not None:
             progress(f + 1, n)
     seconds = {"keyframes_and_edges": time.perf_counter() - start}

@@ -50,6 +50,8 @@ class GraphBuilder:
         self.window: list[Frame] = []  # the last two keyframes
         self.last_motion: tuple[np.ndarray, int] | None = None  # (T_{k-1}_k, frame gap) of the last good pair
         self.last_linked = 0
+        self.last_pair: tuple[int, np.ndarray | None] | None = None
+        """(frame gap, T_{k-1}_k or None where it failed) of the last keyframe pair registered (None: none yet)."""
 
     def add(self, f: int, frame: Frame) -> None:
         self.descriptors.append(appearance_descriptor(frame))
@@ -73,6 +75,7 @@ class GraphBuilder:
                 # motion that pulls against it (RedKitchen with model tracking: 3.29 cm with skip edges, 2.91
                 # without), so it is registered only where the model's pose was not used.
                 skip = self.method.estimate_many([(first, frame)], [None])[0]
+        self.last_pair = (f - prev.index, consecutive.result.T_a_b if consecutive.success else None)
         self._record(prev.index, f, consecutive, "odometry")
         if skip is not None:
             self._record(first.index, f, skip, "skip")
@@ -182,6 +185,7 @@ class GraphBuilder:
                     r.confidence,
                     estimate.overlap,
                     estimate.residual,
+                    estimate.method,
                 )
             )
         else:

@@ -1,4 +1,5 @@
-"""Keyframe selection (``register.keyframes``): every n-th usable frame, or a new one when the tracked motion grows.
+"""Keyframe selection (``register.keyframes``): every n-th usable frame, a spacing that follows the measured motion,
+or a new one when the tracked motion grows.
 
 The selector also records each examined frame's status (usable depth or not) and, for the ``motion`` policy, the
 pose of every frame it tracked against its keyframe.
@@ -22,7 +23,9 @@ class KeyframeSelector:
     """Yields keyframes (frame index, Frame) in order and records every examined frame's status.
 
     ``every_n``: the first usable frame of each window of ``keyframes.every`` frames, plus the last usable
-    frame. ``motion``: tracks each frame against the current keyframe with ``refine_pose`` and starts a new
+    frame. ``adaptive``: the next keyframe ``interval`` frames after the last (the next usable frame from there),
+    the interval set by ``observe`` from the motion of each registered keyframe pair, plus the last usable frame.
+    ``motion``: tracks each frame against the current keyframe with ``refine_pose`` and starts a new
     keyframe when tracking fails, the motion or gap grows too large, or the depth overlap drops.
     """
 
@@ -31,6 +34,22 @@ class KeyframeSelector:
         self.check = GeometricCheck(config.check)
         self.status = np.full(n, -1, dtype=np.int8)
         self.tracked: dict[int, tuple[int, np.ndarray]] = {}
+        self.interval = 1
+        """``adaptive``: frames from this keyframe to the next; starts at 1 (nothing is known of the motion yet)."""
+
+    def observe(self, gap: int, T_prev_key: np.ndarray | None) -> None:
+        """``adaptive``: the keyframe pair just registered, ``gap`` frames apart, moved by ``T_prev_key`` (None: it
+        failed). The next interval is the most frames that the pair's motion per frame keeps within
+        ``keyframes.translation`` and ``keyframes.rotation_deg``, between 1 and ``keyframes.every``; a failed
+        pair halves it, so a recording whose frames are far apart is registered frame to frame."""
+        kf = self.config.keyframes
+        if T_prev_key is None:
+            self.interval = max(1, self.interval // 2)
+            return
+        per_frame_t = float(np.linalg.norm(T_prev_key[:3, 3])) / max(gap, 1)
+        per_frame_r = rotation_angle_deg(T_prev_key[:3, :3]) / max(gap, 1)
+        fits = min(kf.translation / max(per_frame_t, 1e-9), kf.rotation_deg / max(per_frame_r, 1e-9))
+        self.interval = int(np.clip(np.floor(fits), 1, kf.every))
 
     def usable(self, index: int) -> tuple[bool, Frame | None]:
         frame = self.frames(index)
@@ -39,8 +58,11 @@ class KeyframeSelector:
         return ok, frame
 
     def __iter__(self) -> Iterator[tuple[int, Frame]]:
-        if self.config.keyframes.policy == "motion":
+        policy = self.config.keyframes.policy
+        if policy == "motion":
             yield from self._by_motion()
+        elif policy == "adaptive":
+            yield from self._adaptive()
         else:
             yield from self._every_n()
 
@@ -54,7 +76,24 @@ class KeyframeSelector:
                     last = f
                     yield f, frame
                     break
-        for f in range(self.n - 1, last, -1):  # end on the last usable frame, so no frame lies past the last keyframe
+        yield from self._last_usable(last)
+
+    def _adaptive(self) -> Iterator[tuple[int, Frame]]:
+        f, last = 0, -1
+        while f < self.n:
+            ok, frame = self.usable(f)
+            if not ok:
+                f += 1
+                continue
+            assert frame is not None
+            last = f
+            yield f, frame  # the caller registers it and calls observe() before the next one is chosen
+            f += self.interval
+        yield from self._last_usable(last)
+
+    def _last_usable(self, last: int) -> Iterator[tuple[int, Frame]]:
+        """The last usable frame after keyframe ``last``, if any, so that no frame lies past the last keyframe."""
+        for f in range(self.n - 1, last, -1):
             if self.status[f] == -1:
                 ok, frame = self.usable(f)
                 if ok:
