@@ -21,6 +21,7 @@ LAYERS = [
         "recon.odometry",
         "recon.check",
         "recon.tsdf",
+        "recon.dynamic",
         "recon.framecache",
         "recon.descriptors",
     ),

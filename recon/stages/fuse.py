@@ -5,8 +5,10 @@ metres). The mesh comes back in the world frame, metres.
 
 The volume itself (and the Open3D conventions it handles) is ``recon.tsdf.TsdfVolume``.
 
-After extraction, connected pieces of the mesh with too few triangles (floating specks from depth noise
-or from outliers seen in a few frames) are removed (``remove_small_fragments``).
+Pixels that the frames ``fuse.moving_neighbours`` before and after see through (``recon.dynamic``: people or
+objects that moved) are left out, so that they leave no ghosts. After extraction, connected pieces of the mesh with
+too few triangles (floating specks from depth noise or from outliers seen in a few frames) are removed
+(``remove_small_fragments``).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from recon.config import FuseConfig
+from recon.dynamic import moving_pixels
 from recon.errors import ReconError
 from recon.framecache import FrameCache, valid_depth_pixels
 from recon.tsdf import TsdfVolume
@@ -51,37 +54,60 @@ def fuse_main_segment(
 ) -> tuple[Mesh, dict[str, Any]]:
     """The fuse stage: every ``config.every_kth`` frame of ``frame_indices`` fused at its pose, in canonical order.
 
-    frames: the sequence's frames (decoded once each; a frame that cannot be decoded is fused blank and reported).
-    frame_indices: (M,) the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its
-    stats (frames fused, frames without depth, vertices, triangles, unreadable frames). ReconError for an empty mesh.
+    frames: the sequence's frames (a frame that cannot be decoded is fused blank and reported; with
+    ``moving_neighbours`` its capacity should hold 2 x that + 2 frames, so each is decoded once). frame_indices: (M,)
+    the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its stats (frames fused,
+    frames without depth, the share of valid depth left out as moving, vertices, triangles, unreadable frames).
+    ReconError for an empty mesh.
     """
     step = max(config.every_kth, 1)
-    chosen = np.asarray(frame_indices)[::step]
+    frame_indices, poses = np.asarray(frame_indices), np.asarray(poses)
+    chosen = range(0, len(frame_indices), step)
     stats: dict[str, Any] = {"frames": len(chosen), "no_depth": 0}
     blank = (
         np.zeros((intrinsics.height, intrinsics.width, 3), np.uint8),
         np.zeros((intrinsics.height, intrinsics.width), np.float32),
     )
+    valid = moving = 0
 
     def decoded() -> Iterator[FrameInput]:
-        for f in chosen:
-            frame = frames.get(int(f))
+        nonlocal valid, moving
+        for k in chosen:
+            frame = frames.get(int(frame_indices[k]))
             if valid_depth_pixels(frame) == 0:
                 stats["no_depth"] += 1
+            elif frame is not None and config.moving_neighbours > 0:
+                others = _neighbours(frames, frame_indices, poses, k, config.moving_neighbours)
+                mask = moving_pixels(frame, poses[k], others, config.moving_tolerance)
+                valid, moving = valid + int(np.count_nonzero(frame.depth > 0)), moving + int(mask.sum())
+                frame = replace(frame, depth=np.where(mask, np.float32(0.0), frame.depth))
             yield frame if frame is not None else blank
 
     # every_kth is applied here, so that skipped frames are never decoded.
     once = replace(config, every_kth=1)
-    mesh = fuse_frames(decoded(), np.asarray(poses)[::step], intrinsics, once, progress=progress)
+    mesh = fuse_frames(decoded(), poses[::step], intrinsics, once, progress=progress)
     if mesh.is_empty:
         raise ReconError(
             "fusion produced an empty mesh: check the depth units and fuse.depth_min / fuse.depth_max "
             f"({config.depth_min}-{config.depth_max} m), and that at least fuse.weight_threshold frames see the scene"
         )
     mesh = mesh.canonical()
-    stats.update(vertices=len(mesh.vertices), triangles=len(mesh.triangles))
+    stats.update(vertices=len(mesh.vertices), triangles=len(mesh.triangles), moving_share=moving / max(valid, 1))
     stats["unreadable"] = {str(f): reason for f, reason in sorted(frames.unreadable.items())}  # fused blank
     return mesh, stats
+
+
+def _neighbours(
+    frames: FrameCache, frame_indices: np.ndarray, poses: np.ndarray, k: int, distance: int
+) -> list[tuple[Frame, np.ndarray]]:
+    """(frame, ``T_world_cam``) of the main segment's frames ``distance`` before and after position k, if readable."""
+    out = []
+    for p in (k - distance, k + distance):
+        if 0 <= p < len(frame_indices):
+            frame = frames.get(int(frame_indices[p]))
+            if frame is not None:
+                out.append((frame, poses[p]))
+    return out
 
 
 def fuse_frames(

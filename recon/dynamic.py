@@ -1,0 +1,61 @@
+"""Depth of moving things: pixels that other frames of the registered sequence see through.
+
+A static surface point of frame f, seen from another registered frame n, is either visible there (n's depth at its
+pixel agrees with its distance) or hidden behind something nearer (n's depth is smaller). n's depth can only be
+*larger* than the point's distance, i.e. n looked through the point at a surface behind it, if the point was not
+there when n was taken: a person or object that moved (free-space violation, as in dynamic-scene fusion). Such
+pixels are left out of fusion, so that people walking through the view leave no ghosts in the mesh.
+
+Depth edges, depth noise and small pose errors also put n's depth a little beyond a static point, so a violation
+needs it to lie ``tolerance`` metres (or ``tolerance_rel`` of the distance) beyond; one frame that sees through a
+pixel makes it moving.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from recon.geometry import backproject, invert_pose, nearest_pixels, transform_points
+from recon.types import Frame
+
+__all__ = ["moving_pixels"]
+
+
+def moving_pixels(
+    frame: Frame,
+    T_world_frame: np.ndarray,
+    others: list[tuple[Frame, np.ndarray]],
+    tolerance: float = 0.1,
+    tolerance_rel: float = 0.05,
+    stride: int = 4,
+) -> np.ndarray:
+    """(H, W) bool: ``frame``'s valid depth pixels that some frame of ``others`` sees through.
+
+    T_world_frame / the poses in ``others``: (4, 4) ``T_world_cam``, camera-to-world, metres. A pixel is tested on a
+    grid every ``stride`` pixels (its block of stride x stride pixels shares the verdict); it is moving when, moved
+    into another frame, it lands inside that image on valid depth farther than its own distance by more than
+    ``max(tolerance, tolerance_rel * distance)``.
+    """
+    h, w = frame.depth.shape
+    points, pixels = _grid_points(frame, stride)
+    moving = np.zeros(len(points), dtype=bool)
+    for other, T_world_other in others:
+        q = transform_points(invert_pose(T_world_other) @ T_world_frame, points)
+        row, col, inside = nearest_pixels(q, other.intrinsics, *other.depth.shape)
+        seen = other.depth[row, col].astype(np.float64)
+        z = q[inside, 2]
+        behind = (seen > 0) & np.isfinite(seen) & (seen > z + np.maximum(tolerance, tolerance_rel * z))
+        hits = np.flatnonzero(inside)[behind]
+        moving[hits] = True
+    coarse = np.zeros(((h + stride - 1) // stride, (w + stride - 1) // stride), np.uint8)
+    coarse[pixels[moving, 0] // stride, pixels[moving, 1] // stride] = 1
+    mask = cv2.resize(coarse, (coarse.shape[1] * stride, coarse.shape[0] * stride), interpolation=cv2.INTER_NEAREST)
+    return (mask[:h, :w] > 0) & (frame.depth > 0)
+
+
+def _grid_points(frame: Frame, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) camera points of the valid depth on the ``stride`` grid and their (N, 2) (row, col) pixels."""
+    points, flat = backproject(frame.depth, frame.intrinsics, stride=max(int(stride), 1))
+    w = frame.depth.shape[1]
+    return points, np.stack([flat // w, flat % w], axis=1)
