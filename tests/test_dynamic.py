@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from recon.dynamic import moving_pixels
 from recon.synthetic import SyntheticConfig, render_sequence
 
