@@ -223,7 +223,8 @@ class FuseConfig:
     every_kth: int = 1
     """Integrate every k-th frame only."""
     weight_threshold: float = 3.0
-    """Mesh only voxels observed at least this many times (fewer frames than this give an empty mesh)."""
+    """Mesh only voxels observed at least this many times; where fewer than twice this many frames are fused, by at
+    least half of them (so a recording of three keyframes still gives a mesh)."""
     min_fragment_triangles: int = 100
     """Drop connected mesh pieces with fewer triangles than this (0 = keep all)."""
     min_fragment_fraction: float = 0.0

@@ -125,7 +125,8 @@ def fuse_frames(
     warning). Every ``config.every_kth`` frame is integrated, starting with frame 0.
 
     Returns the mesh in the world frame (metres) with small fragments removed; an empty ``Mesh`` (and
-    a warning) when nothing was observed often enough (``config.weight_threshold``). Raises ValueError when
+    a warning) when nothing was observed often enough (``config.weight_threshold`` times, or by half the frames
+    when fewer than twice that many are integrated). Raises ValueError when
     the frame count differs from the pose count, or a frame's size differs from the intrinsics.
     """
     config = config if config is not None else FuseConfig()
@@ -153,7 +154,9 @@ def fuse_frames(
             config.depth_max,
         )
 
-    mesh = volume.extract_mesh(config.weight_threshold)
+    # A recording of a few frames cannot show a voxel weight_threshold times: half its frames must do.
+    weight = min(config.weight_threshold, max(1.0, float(np.ceil(integrated / 2))))
+    mesh = volume.extract_mesh(weight)
     n_before = len(mesh.triangles)
     mesh = remove_small_fragments(mesh, config.min_fragment_triangles, config.min_fragment_fraction)
     logger.info(
@@ -172,7 +175,7 @@ def fuse_frames(
         logger.warning(
             "fusion produced an empty mesh: check the poses, depth units and depth_min/depth_max "
             "(weight_threshold %.1f needs that many observations per voxel)",
-            config.weight_threshold,
+            weight,
         )
     return mesh
 

@@ -32,6 +32,15 @@ def mesh(sequence: SyntheticSequence) -> Mesh:
     return fuse_frames(zip(sequence.colors, sequence.depths, strict=True), sequence.poses, sequence.intrinsics, CONFIG)
 
 
+def test_three_frames_still_give_a_mesh(sequence: SyntheticSequence) -> None:
+    """weight_threshold 3 over 3 frames would keep only what all three see; half of them must do instead."""
+    picks = [0, 10, 20]
+    frames = [(sequence.colors[k], sequence.depths[k]) for k in picks]
+    mesh = fuse_frames(frames, sequence.poses[picks], sequence.intrinsics, CONFIG)
+    assert len(mesh.triangles) > 1000
+    assert np.median(surface_distance(sequence, mesh.vertices)) < VOXEL / 2
+
+
 def surface_distance(sequence: SyntheticSequence, points: np.ndarray) -> np.ndarray:
     """(N,) exact distance, metres, from world points to the synthetic scene's surface."""
     scene = o3d.t.geometry.RaycastingScene()
