@@ -57,7 +57,7 @@ def test_slow_video_keeps_every_fifth_frame_and_far_apart_frames_are_registered_
     slow = render_sequence(SyntheticConfig(n_frames=31, width=160, height=120)).to_sequence()  # 2 cm, 1 deg a frame
     result = register_sequence(slow.__getitem__, slow.timestamps, _Truth(), config)
     gaps = np.diff(result.keyframes)
-    assert gaps[0] == 1 and set(gaps[1:-1].tolist()) == {5}
+    assert set(gaps[:-1].tolist()) == {5}  # odometry of frames 0 and 1 measured the motion before any keyframe pair
     fast = render_sequence(SyntheticConfig(n_frames=12, width=160, height=120, pan_deg_per_frame=8.0)).to_sequence()
     result = register_sequence(fast.__getitem__, fast.timestamps, _Truth(), config)
     assert result.keyframes.tolist() == list(range(12)) and result.counts["bridge"] == 0

@@ -35,7 +35,7 @@ class KeyframeSelector:
         self.status = np.full(n, -1, dtype=np.int8)
         self.tracked: dict[int, tuple[int, np.ndarray]] = {}
         self.interval = 1
-        """``adaptive``: frames from this keyframe to the next; starts at 1 (nothing is known of the motion yet)."""
+        """``adaptive``: frames from this keyframe to the next (first set by ``_probe_motion``)."""
 
     def observe(self, gap: int, T_prev_key: np.ndarray | None) -> None:
         """``adaptive``: the keyframe pair just registered, ``gap`` frames apart, moved by ``T_prev_key`` (None: it
@@ -86,10 +86,24 @@ class KeyframeSelector:
                 f += 1
                 continue
             assert frame is not None
+            if last < 0:
+                self._probe_motion(f, frame)
             last = f
             yield f, frame  # the caller registers it and calls observe() before the next one is chosen
             f += self.interval
         yield from self._last_usable(last)
+
+    def _probe_motion(self, f: int, frame: Frame) -> None:
+        """The first interval, from RGB-D odometry of frame f to the next frame (a probe, not a keyframe pair): a
+        first keyframe pair one frame apart would be a needless, weak edge on video. Far-apart frames, whose
+        odometry is not accepted or fails the geometric check, start frame to frame."""
+        following = self.frames(f + 1) if f + 1 < self.n else None
+        if valid_depth_pixels(following) < self.config.keyframes.min_depth_pixels:
+            return
+        assert following is not None
+        ref = refine_pose(frame, following, np.eye(4), self.config.refine)
+        if ref.accepted and not self.check(frame, following, ref.T_a_b)[1]:
+            self.observe(1, ref.T_a_b)
 
     def _last_usable(self, last: int) -> Iterator[tuple[int, Frame]]:
         """The last usable frame after keyframe ``last``, if any, so that no frame lies past the last keyframe."""
