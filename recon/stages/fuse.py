@@ -5,9 +5,9 @@ metres). The mesh comes back in the world frame, metres.
 
 The volume itself (and the Open3D conventions it handles) is ``recon.tsdf.TsdfVolume``.
 
-Pixels that the frames ``fuse.moving_neighbours`` before and after see through (``recon.dynamic``: people or
-objects that moved) are left out, so that they leave no ghosts. After extraction, connected pieces of the mesh with
-too few triangles (floating specks from depth noise or from outliers seen in a few frames) are removed
+Pixels that the frames ``fuse.moving_neighbours`` and twice that before and after see through (``recon.dynamic``:
+people or objects that moved) are left out, so that they leave no ghosts. After extraction, connected pieces of the
+mesh with too few triangles (floating specks from depth noise or from outliers seen in a few frames) are removed
 (``remove_small_fragments``).
 """
 
@@ -55,7 +55,7 @@ def fuse_main_segment(
     """The fuse stage: every ``config.every_kth`` frame of ``frame_indices`` fused at its pose, in canonical order.
 
     frames: the sequence's frames (a frame that cannot be decoded is fused blank and reported; with
-    ``moving_neighbours`` its capacity should hold 2 x that + 2 frames, so each is decoded once). frame_indices: (M,)
+    ``moving_neighbours`` its capacity should hold 4 x that + 2 frames, so each is decoded once). frame_indices: (M,)
     the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its stats (frames fused,
     frames without depth, the share of valid depth left out as moving, vertices, triangles, unreadable frames).
     ReconError for an empty mesh.
@@ -100,9 +100,10 @@ def fuse_main_segment(
 def _neighbours(
     frames: FrameCache, frame_indices: np.ndarray, poses: np.ndarray, k: int, distance: int
 ) -> list[tuple[Frame, np.ndarray]]:
-    """(frame, ``T_world_cam``) of the main segment's frames ``distance`` before and after position k, if readable."""
+    """(frame, ``T_world_cam``) of the main segment's frames ``distance`` and twice that before and after position k,
+    where readable (the nearer ones find fast movers, the farther ones the slow, who still cover themselves)."""
     out = []
-    for p in (k - distance, k + distance):
+    for p in (k - 2 * distance, k - distance, k + distance, k + 2 * distance):
         if 0 <= p < len(frame_indices):
             frame = frames.get(int(frame_indices[p]))
             if frame is not None:
