@@ -40,6 +40,7 @@ from recon.io.formats.trajectory import read_trajectory
 from recon.model.precision import cpu_summary, precision_report
 from recon.stages.export.trust import assess_trust
 from recon.synthetic import SyntheticConfig, render_sequence, sample_surface, write_synthetic
+from recon.types import Trajectory
 
 ROOT = Path(__file__).resolve().parents[2]
 RECONSTRUCT = ROOT / "pipelines" / "reconstruct"
@@ -130,6 +131,9 @@ class Row:
     ate_matched: int | None = None
     ate_ratio: float | None = None
     """ate_cm over the full-rate ATE of ``baseline`` (same variant)."""
+    full_same_frames_cm: float | None = None
+    """A subsampled run: the ATE of the full-rate run (same variant) over this run's frames only (a like-for-like
+    baseline: ATE over 5 frames and over 50 of one trajectory differ by their alignment alone)."""
     baseline: str = ""
     summary: dict[str, Any] = field(default_factory=dict)
     mesh: dict[str, dict[str, float]] = field(default_factory=dict)
@@ -280,9 +284,23 @@ def run_one(plan: Planned, sequence: Path, variant: str, overrides: list[str], o
     )
     try:
         _metrics(row, sequence, run_dir, refs)
+        if plan.step != 1:
+            full_dir = run_dir.with_name(f"{variant}-step1")
+            row.full_same_frames_cm = _full_rate_on_these_frames(sequence, run_dir, full_dir)
     except (OSError, ValueError) as exc:
         row.error = f"metrics: {exc}"
     return row
+
+
+def _full_rate_on_these_frames(sequence: Path, run_dir: Path, full_dir: Path) -> float | None:
+    """ATE (cm) of the full-rate run's trajectory over the frames of ``run_dir``'s (None without a full-rate run)."""
+    if not (full_dir / "trajectory.tum").is_file():
+        return None
+    own, full = read_trajectory(run_dir / "trajectory.tum"), read_trajectory(full_dir / "trajectory.tum")
+    keep = np.isin(np.round(full.timestamps, 6), np.round(own.timestamps, 6))
+    if keep.sum() < 3:
+        return None
+    return 100.0 * ate(open_sequence(sequence).ground_truth, Trajectory(full.timestamps[keep], full.poses[keep])).rmse
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -311,11 +329,13 @@ def format_markdown(rows: list[Row], meta: dict[str, Any]) -> str:
         meta.get("cpu_line", "CPU: not recorded"),
         f"Command: `{meta.get('command')}`; variant `{meta.get('variant')}`, overrides: {overrides}.",
         f"ATE: SE(3), cm, over the run's own frames; x full: over the full-rate ATE of the same (or, for the synthetic "
-        f"variants, the static) room. Mesh at {MESH_THRESHOLD_M * 100:.0f} cm after the view alignment; "
+        "variants, the static) room; full here: the full-rate run's ATE over this run's frames only, and x here: ATE "
+        f"over it. Mesh at {MESH_THRESHOLD_M * 100:.0f} cm after the view alignment; "
         "P whole: precision against the whole static surface (ghosts lower it).",
         "",
     ]
-    head = ["dataset", "step", "frames", "ATE cm", "x full", "main segment", "keyframes", "bridged", "segments"]
+    head = ["dataset", "step", "frames", "ATE cm", "x full", "full here", "x here", "main segment", "keyframes"]
+    head += ["bridged", "segments"]
     head += ["mesh ref", "P", "R", "F", "P whole", "train s", "wall s", "trusted", "reasons"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
@@ -329,6 +349,8 @@ def format_markdown(rows: list[Row], meta: dict[str, Any]) -> str:
             str(r.frames),
             _fmt(r.ate_cm),
             _fmt(r.ate_ratio),
+            _fmt(r.full_same_frames_cm),
+            _fmt(r.ate_cm / r.full_same_frames_cm if r.ate_cm is not None and r.full_same_frames_cm else None),
             str(s.get("frames_reconstructed", "-")),
         ]
         cells += [str(s.get("keyframes", "-")), str(s.get("edges_bridge", "-")), str(s.get("segments", "-"))]
