@@ -100,6 +100,12 @@ def memory_sequence(n: int = 40, seed: int = 0, **kwargs) -> tuple[Sequence, np.
 # ---------------------------------------------------------------------------------------------- outputs
 
 
+def summary_edges(report: dict) -> int:
+    """Keyframe edges (odometry, skip, bridge) by the report's summary."""
+    s = report["summary"]
+    return s["edges_odometry"] + s["edges_skip"] + s["edges_bridge"]
+
+
 def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     result = run_pipeline(medium_seq, tmp_path / "run", config(*FAST))
     out = tmp_path / "run"
@@ -124,6 +130,12 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     for key in ("summary", "timings", "metrics", "loops", "failures", "segments", "edges", "train", "invocation"):
         assert key in report, key
     assert report["trust"]["trusted"] and report["trust"]["reasons"] == []  # an exact room, registered well
+    # Every keyframe edge names the method whose pose won; on a textured room SIFT (the configured method) wins.
+    edges = report["keyframe_edges"]
+    assert len(edges) == summary_edges(report) and {e["method"] for e in edges if e["kind"] == "odometry"} == {
+        "sift-refit"
+    }
+    assert report["edges"]["odometry"]["methods"] == {"sift-refit": report["edges"]["odometry"]["count"]}
     assert report["color_registration"]["applied"] is False  # rendered colour is registered to its depth
     machine = report["invocation"]["machine"]  # the CPU and the precision chosen for it
     assert machine["precision"] == "auto" and machine["cpu_model"]

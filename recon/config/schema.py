@@ -429,7 +429,7 @@ class RegisterConfig:
     when ``train.steps=0``; ``random-init`` = the untrained network (seed ``model.seed``)."""
     fallback_method: str = "sift-refit"
     """A second pairwise method (``recon.pairwise``) for the keyframe pairs whose first pose is not both refined and
-    passing the check, before the motion guess and the bridge; '' = none. Each edge names its winner."""
+    passing the check, before the motion guess and the bridge; ``none`` = no fallback. Each edge names its winner."""
     skip_edges: bool = True
     """Also register keyframes k and k + 2 (judged by the robust solver like loops; rescue a blurred keyframe)."""
     lost_after_frames: int = 60

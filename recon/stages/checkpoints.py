@@ -78,10 +78,10 @@ def make_base_method(config: Config, kind: str, path: Path | None) -> PairwiseMe
 
 
 def make_fallback_method(config: Config) -> PairwiseMethod | None:
-    """The ``register.fallback_method`` pairwise method, or None ('' or the same as ``register.method``). A
-    ``learned`` fallback loads ``register.checkpoint`` or the shipped weights (never the train stage's)."""
+    """The ``register.fallback_method`` pairwise method, or None ('', ``none`` or the same as ``register.method``).
+    A ``learned`` fallback loads ``register.checkpoint`` or the shipped weights (never the train stage's)."""
     name = config.register.fallback_method
-    if not name or name == config.register.method:
+    if name in ("", "none") or name == config.register.method:
         return None
     if name != "learned":
         from recon.pairwise import make_method
