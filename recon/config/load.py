@@ -222,7 +222,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "fuse.every_kth", fuse.every_kth >= 1, ">= 1"
     yield "fuse.depth_min", 0 <= fuse.depth_min < fuse.depth_max, "0 <= fuse.depth_min < fuse.depth_max"
     yield "fuse.trunc_voxel_multiplier", fuse.trunc_voxel_multiplier > 0, "> 0"
-    yield "fuse.moving_neighbours", fuse.moving_neighbours >= 0, ">= 0 (0 = off)"
+    yield "fuse.moving_neighbours", all(d >= 1 for d in fuse.moving_neighbours), "frame distances >= 1 (empty = off)"
     yield "fuse.moving_tolerance", fuse.moving_tolerance > 0, "> 0 metres"
     yield "optimize.inlier_probability", 0.0 < opt.inlier_probability < 1.0, "in (0, 1)"
     yield "optimize.prior_sigma", opt.prior_sigma > 0, "> 0"

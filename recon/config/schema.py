@@ -212,9 +212,10 @@ class FuseConfig:
     """Blocks allocated up front (``block_resolution^3`` voxels of 20 bytes each); the hash map doubles when full."""
     trunc_voxel_multiplier: float = 8.0
     """Truncation band in voxels (8 x 1 cm = 8 cm)."""
-    moving_neighbours: int = 10
-    """Each fused frame's pixels that the frames this many and twice this many frames before and after it
-    (registered, in the main segment) see through are moving things and are not fused (``recon.dynamic``); 0 = off."""
+    moving_neighbours: list[int] = field(default_factory=lambda: [5, 10, 20, 40])
+    """Each fused frame's pixels that the frames this many frames before and after it (registered, in the main
+    segment) see through are moving things and are not fused (``recon.dynamic``); empty = off. Near frames find fast
+    movers, far ones the slow, who still cover much of their own place 10 frames on."""
     moving_tolerance: float = 0.1
     """... seen through: the other frame's depth lies this many metres (or 5% of the distance) beyond the pixel."""
     depth_min: float = 0.1

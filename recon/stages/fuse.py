@@ -5,7 +5,7 @@ metres). The mesh comes back in the world frame, metres.
 
 The volume itself (and the Open3D conventions it handles) is ``recon.tsdf.TsdfVolume``.
 
-Pixels that the frames ``fuse.moving_neighbours`` and twice that before and after see through (``recon.dynamic``:
+Pixels that the frames ``fuse.moving_neighbours`` (distances) before and after see through (``recon.dynamic``:
 people or objects that moved) are left out, so that they leave no ghosts. After extraction, connected pieces of the
 mesh with too few triangles (floating specks from depth noise or from outliers seen in a few frames) are removed
 (``remove_small_fragments``).
@@ -55,10 +55,10 @@ def fuse_main_segment(
     """The fuse stage: every ``config.every_kth`` frame of ``frame_indices`` fused at its pose, in canonical order.
 
     frames: the sequence's frames (a frame that cannot be decoded is fused blank and reported; with
-    ``moving_neighbours`` its capacity should hold 4 x that + 2 frames, so each is decoded once). frame_indices: (M,)
-    the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its stats (frames fused,
-    frames without depth, the share of valid depth left out as moving, vertices, triangles, unreadable frames).
-    ReconError for an empty mesh.
+    ``moving_neighbours`` its capacity should hold 2 x the largest + 2 frames, so each is decoded once).
+    frame_indices: (M,) the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its
+    stats (frames fused, frames without depth, the share of valid depth left out as moving, vertices, triangles,
+    unreadable frames). ReconError for an empty mesh.
     """
     step = max(config.every_kth, 1)
     frame_indices, poses = np.asarray(frame_indices), np.asarray(poses)
@@ -76,7 +76,7 @@ def fuse_main_segment(
             frame = frames.get(int(frame_indices[k]))
             if valid_depth_pixels(frame) == 0:
                 stats["no_depth"] += 1
-            elif frame is not None and config.moving_neighbours > 0:
+            elif frame is not None and config.moving_neighbours:
                 others = _neighbours(frames, frame_indices, poses, k, config.moving_neighbours)
                 mask = moving_pixels(frame, poses[k], others, config.moving_tolerance)
                 valid, moving = valid + int(np.count_nonzero(frame.depth > 0)), moving + int(mask.sum())
@@ -98,12 +98,12 @@ def fuse_main_segment(
 
 
 def _neighbours(
-    frames: FrameCache, frame_indices: np.ndarray, poses: np.ndarray, k: int, distance: int
+    frames: FrameCache, frame_indices: np.ndarray, poses: np.ndarray, k: int, distances: list[int]
 ) -> list[tuple[Frame, np.ndarray]]:
-    """(frame, ``T_world_cam``) of the main segment's frames ``distance`` and twice that before and after position k,
-    where readable (the nearer ones find fast movers, the farther ones the slow, who still cover themselves)."""
+    """(frame, ``T_world_cam``) of the main segment's frames ``distances`` before and after position k, where
+    readable."""
     out = []
-    for p in (k - 2 * distance, k - distance, k + distance, k + 2 * distance):
+    for p in [k + sign * d for d in distances for sign in (-1, 1)]:
         if 0 <= p < len(frame_indices):
             frame = frames.get(int(frame_indices[p]))
             if frame is not None:
