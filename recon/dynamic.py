@@ -16,10 +16,13 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from recon.geometry import backproject, invert_pose, nearest_pixels, transform_points
+from recon.geometry import invert_pose, nearest_pixels, transform_points
 from recon.types import Frame
 
 __all__ = ["moving_pixels"]
+
+_GRID_COLUMNS = 80
+"""Columns of the test grid by default (a moving person is tens of columns wide in any view that matters)."""
 
 
 def moving_pixels(
@@ -28,16 +31,18 @@ def moving_pixels(
     others: list[tuple[Frame, np.ndarray]],
     tolerance: float = 0.1,
     tolerance_rel: float = 0.05,
-    stride: int = 4,
+    stride: int | None = None,
 ) -> np.ndarray:
     """(H, W) bool: ``frame``'s valid depth pixels that some frame of ``others`` sees through.
 
     T_world_frame / the poses in ``others``: (4, 4) ``T_world_cam``, camera-to-world, metres. A pixel is tested on a
-    grid every ``stride`` pixels (its block of stride x stride pixels shares the verdict); it is moving when, moved
-    into another frame, it lands inside that image on valid depth farther than its own distance by more than
+    grid every ``stride`` pixels (its block of stride x stride pixels shares the verdict; default: an 80-column grid,
+    8 pixels at 640 x 480, about 5 ms for 8 other frames here); it is moving when, moved into another frame, it lands
+    inside that image on valid depth farther than its own distance by more than
     ``max(tolerance, tolerance_rel * distance)``.
     """
     h, w = frame.depth.shape
+    stride = stride if stride is not None else max(1, round(w / _GRID_COLUMNS))
     points, pixels = _grid_points(frame, stride)
     moving = np.zeros(len(points), dtype=bool)
     for other, T_world_other in others:
@@ -56,6 +61,11 @@ def moving_pixels(
 
 def _grid_points(frame: Frame, stride: int) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) camera points of the valid depth on the ``stride`` grid and their (N, 2) (row, col) pixels."""
-    points, flat = backproject(frame.depth, frame.intrinsics, stride=max(int(stride), 1))
-    w = frame.depth.shape[1]
-    return points, np.stack([flat // w, flat % w], axis=1)
+    h, w = frame.depth.shape
+    rows, cols = np.mgrid[0:h:stride, 0:w:stride]
+    z = frame.depth[rows, cols].astype(np.float64)
+    valid = (z > 0) & np.isfinite(z)
+    rows, cols, z = rows[valid], cols[valid], z[valid]
+    K = frame.intrinsics
+    points = np.stack([(cols - K.cx) * z / K.fx, (rows - K.cy) * z / K.fy, z], axis=1)
+    return points, np.stack([rows, cols], axis=1)
