@@ -76,8 +76,14 @@ HARD_SETS: list[tuple[str, str, range | None, tuple[int, ...], int]] = [
 HARD_ROLL_DEG = 60.0
 """``--hard``: each set again with frame b rolled in-plane by a seeded angle in [-60, 60] degrees."""
 
-HARD_ROWS: list[Row] = [*BASELINE_ROWS, LEARNED_ROWS[0], LEARNED_ROWS[1]]
-"""``--hard``: every registry method, the shipped and the untrained network (``--checkpoint`` adds a row)."""
+HARD_ROWS: list[Row] = [
+    *BASELINE_ROWS,
+    LEARNED_ROWS[0],
+    LEARNED_ROWS[1],
+    ("learned (shipped): roll search", "learned", {"roll_search_test": [-40.0, 40.0]}),
+]
+"""``--hard``: every registry method, the shipped and the untrained network, and the shipped one with the inference
+roll search (b also rolled by -40 and 40 degrees, the most confident pose kept) (``--checkpoint`` adds a row)."""
 
 SUBSETS = (5, 10, 20, 50, 100, 200)
 """Paper Table 3: the number of random correspondence subsets at inference (80 correspondences each)."""

@@ -24,6 +24,7 @@ from recon.config import ModelConfig
 from recon.errors import CheckpointError
 from recon.io.formats.checkpoint import load_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel, model_from_checkpoint
+from recon.model.augment import roll_pose, roll_views
 from recon.model.inputs import resize_frame, to_batch
 from recon.model.procrustes import transform
 from recon.pairwise.base import PairwiseMethodBase, correspondence_information, register_method
@@ -143,7 +144,34 @@ class LearnedRegistration(PairwiseMethodBase):
         generator = torch.Generator().manual_seed(self.config.seed)
         B = len(views_a)
         out = self.model.align(feats[:B], depth_a, K_a, feats[B:], depth_b, K_b, stage="test", generator=generator)
-        return [self._result(out, i) for i in range(B)]
+        results = [self._result(out, i) for i in range(B)]
+        if self.config.roll_search_test:
+            for i, result in enumerate(results):
+                if not result.success or result.confidence < self.config.roll_search_below:
+                    results[i] = self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1])
+        return results
+
+    def _roll_search(
+        self, first: PairResult, feat_a: torch.Tensor, depth_a: torch.Tensor, K_a: torch.Tensor, view_b: tuple
+    ) -> PairResult:
+        """The best of ``first`` and the poses found with view b rolled by each of ``model.roll_search_test``
+        degrees (``recon.model.augment.roll_views``; the roll composed back out of the pose), by confidence.
+
+        A camera roll of 60 degrees defeats an encoder trained on upright video; rolled by the opposite of a
+        nearby search angle, b is nearly upright again."""
+        rgb_b, depth_b, K_b = to_batch(*zip(view_b, strict=True), device=self.device)
+        best = first
+        for angle in self.config.roll_search_test:
+            rgb, depth = roll_views(rgb_b, depth_b, K_b, torch.tensor([float(angle)]))
+            feat = self.model.encoder(rgb)
+            generator = torch.Generator().manual_seed(self.config.seed)
+            out = self.model.align(
+                feat_a[None], depth_a[None], K_a[None], feat, depth, K_b, stage="test", generator=generator
+            )
+            rolled = self._result(out, 0, roll_pose(angle))
+            if rolled.success and (not best.success or rolled.confidence > best.confidence):
+                best = rolled
+        return best
 
     def _features(self, views: list[tuple[Frame, tuple]]) -> torch.Tensor:
         """(N, F, H, W) encoder features of the views' frames, each frame encoded once while it is cached.
@@ -178,12 +206,15 @@ class LearnedRegistration(PairwiseMethodBase):
         while len(self._feature_cache) > self.feature_cache:
             self._feature_cache.popitem(last=False)
 
-    def _result(self, out: Any, i: int) -> PairResult:
+    def _result(self, out: Any, i: int, T_b_rolled: np.ndarray | None = None) -> PairResult:
+        """Pair i of ``out``; ``T_b_rolled``: b was rolled (``roll_pose``), composed out of pose and points."""
         c = self.config
         T = out.T_a_b[i].cpu().numpy().astype(np.float64)
         w = out.corr.weight[i].float().cpu().numpy().astype(np.float64)
         pa = out.points_a[i].float().cpu().numpy().astype(np.float64)
         pb = out.points_b[i].float().cpu().numpy().astype(np.float64)
+        if T_b_rolled is not None:
+            T, pb = T @ np.linalg.inv(T_b_rolled), pb @ T_b_rolled[:3, :3].T
         keep = w > 0
         if int(keep.sum()) < c.min_correspondences:
             return PairResult.failed(f"too few correspondences ({int(keep.sum())} < {c.min_correspondences})")

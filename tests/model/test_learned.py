@@ -10,8 +10,10 @@ import torch
 
 from recon.config import ModelConfig
 from recon.errors import CheckpointError
+from recon.geometry import rotation_angle_deg
 from recon.io.formats.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
+from recon.model.augment import roll_frame
 from recon.model.procrustes import refit_inliers
 from recon.pairwise import learned
 from recon.pairwise.learned import LearnedRegistration
@@ -132,3 +134,17 @@ def test_each_frame_is_encoded_once_and_the_poses_do_not_change() -> None:
     assert sum(encoded) == 3  # both frames still cached
     cached.register(seq[0], f1)  # the same frame decoded again is another image: encoded again
     assert sum(encoded) == 4
+
+
+def test_the_roll_search_recovers_a_pair_rolled_by_sixty_degrees(frames: list[Frame]) -> None:
+    """View b rolled by 60 degrees in-plane: the shipped encoder (trained on upright video) matches it poorly, the
+    roll search (b rolled back by 40 degrees among its hypotheses) finds the pose; the roll is composed out of it."""
+    a, b = frames[0], roll_frame(frames[1], 60.0)
+    truth = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
+    plain = LearnedRegistration().register(a, b)
+    searched = LearnedRegistration(roll_search_test=[-40.0, 40.0]).register(a, b)
+    assert searched.success
+    error = rotation_angle_deg(searched.T_a_b[:3, :3] @ truth[:3, :3].T)
+    plain_error = rotation_angle_deg(plain.T_a_b[:3, :3] @ truth[:3, :3].T) if plain.success else 180.0
+    assert error < 2.0 and error < plain_error
+    assert np.linalg.norm(searched.T_a_b[:3, 3] - truth[:3, 3]) < 0.03
