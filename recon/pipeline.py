@@ -319,7 +319,7 @@ class _Run:
         optimized: OptimizeResult = self.get("optimize")
         main = optimized.main_frames
         return fuse_main_segment(
-            self._frames(capacity=2 * max(self.config.fuse.moving_neighbours, default=0) + 2),
+            self._frames(capacity=1),  # the fuse stage holds the frames it needs
             main,
             optimized.frame_poses[main],
             self.sequence.intrinsics,

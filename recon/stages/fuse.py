@@ -54,8 +54,8 @@ def fuse_main_segment(
 ) -> tuple[Mesh, dict[str, Any]]:
     """The fuse stage: every ``config.every_kth`` frame of ``frame_indices`` fused at its pose, in canonical order.
 
-    frames: the sequence's frames (a frame that cannot be decoded is fused blank and reported; with
-    ``moving_neighbours`` its capacity should hold 2 x the largest + 2 frames, so each is decoded once).
+    frames: the sequence's frames (a frame that cannot be decoded is fused blank and reported; each is decoded
+    once: the frames within the largest of ``moving_neighbours`` of the one being fused are held here).
     frame_indices: (M,) the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its
     stats (frames fused, frames without depth, the share of valid depth left out as moving, vertices, triangles,
     unreadable frames). ReconError for an empty mesh.
@@ -69,15 +69,21 @@ def fuse_main_segment(
         np.zeros((intrinsics.height, intrinsics.width), np.float32),
     )
     valid = moving = 0
+    window = _FrameWindow(frames, frame_indices, max(config.moving_neighbours, default=0))
 
     def decoded() -> Iterator[FrameInput]:
         nonlocal valid, moving
         for k in chosen:
-            frame = frames.get(int(frame_indices[k]))
+            window.advance(k)
+            frame = window.get(k)
             if valid_depth_pixels(frame) == 0:
                 stats["no_depth"] += 1
             elif frame is not None and config.moving_neighbours:
-                others = _neighbours(frames, frame_indices, poses, k, config.moving_neighbours)
+                others = [
+                    (other, poses[p])
+                    for p in (k + sign * d for d in config.moving_neighbours for sign in (-1, 1))
+                    if 0 <= p < len(frame_indices) and (other := window.get(p)) is not None
+                ]
                 mask = moving_pixels(frame, poses[k], others, config.moving_tolerance)
                 valid, moving = valid + int(np.count_nonzero(frame.depth > 0)), moving + int(mask.sum())
                 frame = replace(frame, depth=np.where(mask, np.float32(0.0), frame.depth))
@@ -97,18 +103,23 @@ def fuse_main_segment(
     return mesh, stats
 
 
-def _neighbours(
-    frames: FrameCache, frame_indices: np.ndarray, poses: np.ndarray, k: int, distances: list[int]
-) -> list[tuple[Frame, np.ndarray]]:
-    """(frame, ``T_world_cam``) of the main segment's frames ``distances`` before and after position k, where
-    readable."""
-    out = []
-    for p in [k + sign * d for d in distances for sign in (-1, 1)]:
-        if 0 <= p < len(frame_indices):
-            frame = frames.get(int(frame_indices[p]))
-            if frame is not None:
-                out.append((frame, poses[p]))
-    return out
+class _FrameWindow:
+    """The frames at positions k - reach .. k + reach of ``frame_indices`` around the one being fused (position k),
+    each decoded once: a frame is read when first asked for and dropped when it falls behind the window. An LRU
+    would not do: a frame asked for as the +40 neighbour is asked again as +20, +10, +5 and itself, 40 steps on."""
+
+    def __init__(self, frames: FrameCache, frame_indices: np.ndarray, reach: int) -> None:
+        self.frames, self.indices, self.reach = frames, frame_indices, reach
+        self.held: dict[int, Frame | None] = {}
+
+    def advance(self, k: int) -> None:
+        for p in [p for p in self.held if p < k - self.reach]:
+            del self.held[p]
+
+    def get(self, p: int) -> Frame | None:
+        if p not in self.held:
+            self.held[p] = self.frames.get(int(self.indices[p]))
+        return self.held[p]
 
 
 def fuse_frames(

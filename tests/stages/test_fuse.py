@@ -10,8 +10,9 @@ import pytest
 
 from recon.config import FuseConfig
 from recon.evaluate import mesh_accuracy_completeness
+from recon.framecache import FrameCache
 from recon.geometry import backproject, invert_pose, project, transform_points
-from recon.stages.fuse import fuse_frames, remove_small_fragments
+from recon.stages.fuse import fuse_frames, fuse_main_segment, remove_small_fragments
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, Mesh
 
@@ -251,3 +252,12 @@ def test_mesh_metrics_on_known_offsets() -> None:
     assert empty["fscore"] == 0.0 and empty["accuracy"] == np.inf
     with pytest.raises(ValueError, match="empty"):
         mesh_accuracy_completeness(plane, np.zeros((0, 3)))
+
+
+def test_the_main_segment_is_fused_with_each_frame_decoded_once(sequence: SyntheticSequence) -> None:
+    """The moving-pixel mask reads frames up to 40 positions away: each frame is still decoded once."""
+    frames = FrameCache(sequence.to_sequence(), capacity=1)
+    n = len(sequence.poses)
+    mesh, stats = fuse_main_segment(frames, np.arange(n), sequence.poses, sequence.intrinsics, CONFIG)
+    assert frames.decodes == n and stats["frames"] == n and len(mesh.triangles) > 1000
+    assert stats["moving_share"] < 0.02  # a static room: almost nothing is seen through
