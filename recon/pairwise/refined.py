@@ -180,17 +180,12 @@ class RefinedRegistration(PairwiseMethodBase):
         T = np.asarray(start_pose, dtype=np.float64)
         if cfg.refine.enabled:
             refine = cfg.refine
-            bounds = (refine.guess_max_translation, refine.guess_max_rotation_deg) if from_guess else None
             wide = refine.wide and not from_guess
-            ref = refine_pose(
-                frame_a, frame_b, T, refine, bounds=(np.inf, np.inf) if wide else bounds, clouds=self.clouds
-            )
+            bounds = (refine.guess_max_translation, refine.guess_max_rotation_deg) if from_guess else None
+            ref = refine_pose(frame_a, frame_b, T, refine, (np.inf, np.inf) if wide else bounds, self.clouds)
             out.fitness, out.refine_reason = ref.fitness, ref.reason
-            if (
-                ref.accepted
-                and wide
-                and (ref.moved_m > refine.max_translation or ref.moved_deg > refine.max_rotation_deg)
-            ):
+            beyond_cap = ref.moved_m > refine.max_translation or ref.moved_deg > refine.max_rotation_deg
+            if ref.accepted and wide and beyond_cap:
                 if self._judge(out, frame_a, frame_b, ref.T_a_b):  # a wide move stands on the check alone
                     out.refined = True
                     return out

@@ -23,12 +23,16 @@ def test_the_interval_is_the_most_frames_whose_motion_stays_within_the_limits() 
     assert selector.interval == 1  # nothing is known of the motion at the start
     selector.observe(1, make_pose(np.eye(3), [0.007, 0, 0]))  # 7 mm a frame: 5 frames are 3.5 cm
     assert selector.interval == 5
-    selector.observe(5, make_pose(np.eye(3), [0.15, 0, 0]))  # 3 cm a frame: 3 frames fit in 10 cm
-    assert selector.interval == 3
-    selector.observe(3, make_pose(so3_exp([0, np.radians(12.0), 0]), [0.01, 0, 0]))  # 4 deg a frame: 2 fit
+    selector.observe(5, make_pose(np.eye(3), [0.13, 0, 0]))  # 13 cm: over the 10 cm limit, within 1.5x of it
+    assert selector.interval == 5
+    selector.observe(5, make_pose(np.eye(3), [0.25, 0, 0]))  # 5 cm a frame: 2 frames fit
+    assert selector.interval == 2
+    selector.observe(2, make_pose(so3_exp([0, np.radians(12.0), 0]), [0.01, 0, 0]))  # 12 deg: within 1.5x of 10
     assert selector.interval == 2
     selector.observe(2, make_pose(np.eye(3), [0.4, 0, 0]))  # far beyond the limit: frame to frame
     assert selector.interval == 1
+    selector.observe(1, make_pose(np.eye(3), [0.007, 0, 0]))  # slow again: back to every 5th frame at once
+    assert selector.interval == 5
 
 
 def test_a_failed_pair_halves_the_interval() -> None:

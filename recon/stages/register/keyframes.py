@@ -18,6 +18,9 @@ from recon.geometry import rotation_angle_deg
 from recon.odometry import refine_pose
 from recon.types import Frame
 
+_HYSTERESIS = 1.5
+"""``adaptive``: the interval shrinks only when the motion over it exceeds the limits by this factor."""
+
 
 class KeyframeSelector:
     """Yields keyframes (frame index, Frame) in order and records every examined frame's status.
@@ -40,8 +43,9 @@ class KeyframeSelector:
     def observe(self, gap: int, T_prev_key: np.ndarray | None) -> None:
         """``adaptive``: the keyframe pair just registered, ``gap`` frames apart, moved by ``T_prev_key`` (None: it
         failed). The next interval is the most frames that the pair's motion per frame keeps within
-        ``keyframes.translation`` and ``keyframes.rotation_deg``, between 1 and ``keyframes.every``; a failed
-        pair halves it, so a recording whose frames are far apart is registered frame to frame."""
+        ``keyframes.translation`` and ``keyframes.rotation_deg``, between 1 and ``keyframes.every`` (it grows to that at
+        once but shrinks only when the motion over the current interval exceeds the limits by ``_HYSTERESIS``); a
+        failed pair halves it, so a recording whose frames are far apart is registered frame to frame."""
         kf = self.config.keyframes
         if T_prev_key is None:
             self.interval = max(1, self.interval // 2)
@@ -49,7 +53,11 @@ class KeyframeSelector:
         per_frame_t = float(np.linalg.norm(T_prev_key[:3, 3])) / max(gap, 1)
         per_frame_r = rotation_angle_deg(T_prev_key[:3, :3]) / max(gap, 1)
         fits = min(kf.translation / max(per_frame_t, 1e-9), kf.rotation_deg / max(per_frame_r, 1e-9))
-        self.interval = int(np.clip(np.floor(fits), 1, kf.every))
+        target = int(np.clip(np.floor(fits), 1, kf.every))
+        # A spacing within half again of the limits is kept: handheld speed varies from pair to pair, and a spacing
+        # that follows each pair's speed cost RedKitchen every 2nd frame 3.06 -> 3.50 cm.
+        if target >= self.interval or fits * _HYSTERESIS < self.interval:
+            self.interval = target
 
     def usable(self, index: int) -> tuple[bool, Frame | None]:
         frame = self.frames(index)
