@@ -136,6 +136,7 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
         "sift-refit"
     }
     assert report["edges"]["odometry"]["methods"] == {"sift-refit": report["edges"]["odometry"]["count"]}
+    assert 0 <= report["summary"]["moving_depth_share"] < 0.02  # a static room: (almost) nothing left out as moving
     assert report["color_registration"]["applied"] is False  # rendered colour is registered to its depth
     machine = report["invocation"]["machine"]  # the CPU and the precision chosen for it
     assert machine["precision"] == "auto" and machine["cpu_model"]

@@ -3,7 +3,7 @@ writes config.yaml, report.json and report.html.
 
 report.json is the same for the same stage results, except its ``invocation`` section (which stages ran or
 were cached this time, peak memory, the machine). Sections: ``summary`` (counts of frames, keyframes, edges,
-loops, mesh size, throughput), ``timings`` (compute seconds per stage), ``metrics`` and ``depth_check`` (the
+loops, mesh size, the share of depth left out of the mesh as moving, throughput), ``timings`` (compute seconds per stage), ``metrics`` and ``depth_check`` (the
 export stage's), ``loops`` (one row per loop candidate), ``failures``, ``color_registration``, ``segments``,
 ``edges`` (per edge kind: counts, overlap, the methods whose poses won), ``keyframe_edges`` (each keyframe edge's
 i, j, kind and winning method), ``train``. report.html shows them, with the mesh views and plots of
@@ -92,6 +92,7 @@ def build_report(
         "skip_edges_rejected": sum(not r["accepted"] for r in optimized.skip),
         "mesh_vertices": fuse_stats.get("vertices", 0),
         "mesh_triangles": fuse_stats.get("triangles", 0),
+        "moving_depth_share": float(fuse_stats.get("moving_share", 0.0)),
         "frames_per_second": len(seq) / pipeline_seconds if pipeline_seconds > 0 else None,
         "method": method,
     }
