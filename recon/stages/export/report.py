@@ -3,11 +3,11 @@ writes config.yaml, report.json and report.html.
 
 report.json is the same for the same stage results, except its ``invocation`` section (which stages ran or
 were cached this time, peak memory, the machine). Sections: ``summary`` (counts of frames, keyframes, edges,
-loops, mesh size, the share of depth left out of the mesh as moving, throughput), ``timings`` (compute seconds per stage), ``metrics`` and ``depth_check`` (the
-export stage's), ``loops`` (one row per loop candidate), ``failures``, ``color_registration``, ``segments``,
-``edges`` (per edge kind: counts, overlap, the methods whose poses won), ``keyframe_edges`` (each keyframe edge's
-i, j, kind and winning method), ``train``. report.html shows them, with the mesh views and plots of
-``recon.stages.export.figures`` (``write_report``'s ``pictures``).
+loops, mesh size, the share of depth left out of the mesh as moving, throughput), ``timings`` (compute seconds per
+stage), ``metrics`` and ``depth_check`` (the export stage's), ``loops`` (one row per loop candidate), ``failures``,
+``color_registration``, ``segments``, ``edges`` (per edge kind: counts, overlap, the methods whose poses won),
+``keyframe_edges`` (each keyframe edge's i, j, kind and winning method), ``train``. report.html shows them, with the
+mesh views and plots of ``recon.stages.export.figures`` (``write_report``'s ``pictures``).
 """
 
 from __future__ import annotations
