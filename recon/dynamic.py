@@ -16,7 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from recon.geometry import invert_pose, nearest_pixels, transform_points
+from recon.geometry import backproject, invert_pose, nearest_pixels, transform_points
 from recon.types import Frame
 
 __all__ = ["moving_pixels"]
@@ -61,11 +61,5 @@ def moving_pixels(
 
 def _grid_points(frame: Frame, stride: int) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) camera points of the valid depth on the ``stride`` grid and their (N, 2) (row, col) pixels."""
-    h, w = frame.depth.shape
-    rows, cols = np.mgrid[0:h:stride, 0:w:stride]
-    z = frame.depth[rows, cols].astype(np.float64)
-    valid = (z > 0) & np.isfinite(z)
-    rows, cols, z = rows[valid], cols[valid], z[valid]
-    K = frame.intrinsics
-    points = np.stack([(cols - K.cx) * z / K.fx, (rows - K.cy) * z / K.fy, z], axis=1)
-    return points, np.stack([rows, cols], axis=1)
+    points, flat = backproject(frame.depth, frame.intrinsics, stride)
+    return points, np.stack(np.divmod(flat, frame.depth.shape[1]), axis=1)

@@ -144,15 +144,13 @@ def backproject(depth: np.ndarray, intrinsics: Intrinsics, stride: int = 1) -> t
     flat pixel indices (N,) into the (H, W) image they came from (row-major), every ``stride`` pixels.
     """
     h, w = depth.shape
-    u, v = pixel_grid(w, h)
-    sel = (slice(None, None, stride), slice(None, None, stride))
-    z = depth[sel].astype(np.float64)
+    v, u = np.mgrid[0:h:stride, 0:w:stride]  # only the sampled pixels: the check samples every 8th on a hot path
+    z = depth[v, u].astype(np.float64)
     valid = z > 0
-    flat = (v[sel] * w + u[sel]).astype(np.int64)[valid]
-    z = z[valid]
-    x = (u[sel][valid] - intrinsics.cx) * z / intrinsics.fx
-    y = (v[sel][valid] - intrinsics.cy) * z / intrinsics.fy
-    return np.stack([x, y, z], axis=1), flat
+    u, v, z = u[valid], v[valid], z[valid]
+    x = (u - intrinsics.cx) * z / intrinsics.fx
+    y = (v - intrinsics.cy) * z / intrinsics.fy
+    return np.stack([x, y, z], axis=1), (v * w + u).astype(np.int64)
 
 
 def project(points: np.ndarray, intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

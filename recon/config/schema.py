@@ -112,10 +112,8 @@ class ModelConfig:
     loss_depth: float = 1.0
     loss_corr: float = 0.1
     roll_search_test: list[float] = field(default_factory=list)
-    """Inference: where the pose's confidence is below ``roll_search_below``, register view b again rolled by each
-    of these angles (degrees) and keep the most confident pose (the encoder is not rotation invariant)."""
-    roll_search_below: float = 1.0
-    """... the confidence under which the roll search runs (1.0: on every pair)."""
+    """Inference: register view b again rolled by each of these angles (degrees) and keep the most confident pose
+    (the encoder is not rotation invariant; about 3x the time per pair with two angles); empty = off."""
     min_valid_points: int = 400
     """Inference: a frame with fewer valid-depth pixels at the model's resolution fails the pair."""
     min_correspondences: int = 20

@@ -146,9 +146,10 @@ class LearnedRegistration(PairwiseMethodBase):
         out = self.model.align(feats[:B], depth_a, K_a, feats[B:], depth_b, K_b, stage="test", generator=generator)
         results = [self._result(out, i) for i in range(B)]
         if self.config.roll_search_test:
-            for i, result in enumerate(results):
-                if not result.success or result.confidence < self.config.roll_search_below:
-                    results[i] = self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1])
+            results = [
+                self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1])
+                for i, result in enumerate(results)
+            ]
         return results
 
     def _roll_search(

@@ -87,9 +87,10 @@ def make_fallback_method(config: Config) -> PairwiseMethod | None:
         from recon.pairwise import make_method
 
         return make_method(name)
-    kind = "random-init" if config.register.checkpoint == "random-init" else "file"
-    path = Path(config.register.checkpoint) if config.register.checkpoint not in ("", "random-init") else None
-    return make_base_method(config, kind, path if path is not None else SHIPPED_WEIGHTS)
+    ref = config.register.checkpoint
+    if ref == "random-init":
+        return make_base_method(config, "random-init", None)
+    return make_base_method(config, "file", Path(ref) if ref else SHIPPED_WEIGHTS)
 
 
 def file_fingerprint(path: Path) -> str:

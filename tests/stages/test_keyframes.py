@@ -1,16 +1,13 @@
-"""Keyframe spacing that follows the measured motion (``register.keyframes.policy=adaptive``, the default)."""
+"""Keyframe spacing that follows the measured motion (``register.keyframes.policy=adaptive``, the default); the
+whole register stage with it: ``tests/stages/test_register.py``."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from recon.config import KeyframeConfig, RegisterConfig
-from recon.geometry import invert_pose, make_pose, so3_exp
-from recon.pairwise.base import PairwiseMethodBase
-from recon.stages.register import register_sequence
+from recon.geometry import make_pose, so3_exp
 from recon.stages.register.keyframes import KeyframeSelector
-from recon.synthetic import SyntheticConfig, render_sequence
-from recon.types import Frame, PairResult
 
 
 def _selector(every: int = 5) -> KeyframeSelector:
@@ -44,24 +41,3 @@ def test_a_failed_pair_halves_the_interval() -> None:
     for _ in range(3):
         selector.observe(4, None)
     assert selector.interval == 1
-
-
-class _Truth(PairwiseMethodBase):
-    name = "truth"
-
-    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
-        assert frame_a.T_world_cam is not None and frame_b.T_world_cam is not None
-        T = invert_pose(frame_a.T_world_cam) @ frame_b.T_world_cam
-        return PairResult(T, True, confidence=0.9, information=np.eye(6))
-
-
-def test_slow_video_keeps_every_fifth_frame_and_far_apart_frames_are_registered_frame_to_frame() -> None:
-    config = RegisterConfig()
-    config.refine.enabled = False
-    slow = render_sequence(SyntheticConfig(n_frames=31, width=160, height=120)).to_sequence()  # 2 cm, 1 deg a frame
-    result = register_sequence(slow.__getitem__, slow.timestamps, _Truth(), config)
-    gaps = np.diff(result.keyframes)
-    assert set(gaps[:-1].tolist()) == {5}  # odometry of frames 0 and 1 measured the motion before any keyframe pair
-    fast = render_sequence(SyntheticConfig(n_frames=12, width=160, height=120, pan_deg_per_frame=8.0)).to_sequence()
-    result = register_sequence(fast.__getitem__, fast.timestamps, _Truth(), config)
-    assert result.keyframes.tolist() == list(range(12)) and result.counts["bridge"] == 0

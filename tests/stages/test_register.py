@@ -305,3 +305,15 @@ def test_odometry_for_the_frames_between_keeps_the_models_poses(noisy_room: Synt
     # Frames 1-4 and 6-9, before the model holds 10 frames; the model's runs are not bit-reproducible
     # (Open3D's ray cast and odometry differ by ~0.5 mm between runs), so the split is counted.
     assert both.counts["odometry_tracked"] == len(between) - len(model_only.tracked_frames) == 8
+
+
+def test_slow_video_keeps_every_fifth_frame_and_far_apart_frames_are_registered_frame_to_frame() -> None:
+    config = RegisterConfig()
+    config.refine.enabled = False  # the truth needs no refinement
+    slow = render_sequence(SyntheticConfig(n_frames=31, width=160, height=120)).to_sequence()  # 2 cm, 1 deg a frame
+    result = register_sequence(slow.__getitem__, slow.timestamps, _Truth(), config)
+    gaps = np.diff(result.keyframes)
+    assert set(gaps[:-1].tolist()) == {5}  # odometry of frames 0 and 1 measured the motion before any keyframe pair
+    fast = render_sequence(SyntheticConfig(n_frames=12, width=160, height=120, pan_deg_per_frame=8.0)).to_sequence()
+    result = register_sequence(fast.__getitem__, fast.timestamps, _Truth(), config)
+    assert result.keyframes.tolist() == list(range(12)) and result.counts["bridge"] == 0
