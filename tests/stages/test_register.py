@@ -317,3 +317,21 @@ def test_slow_video_keeps_every_fifth_frame_and_far_apart_frames_are_registered_
     fast = render_sequence(SyntheticConfig(n_frames=12, width=160, height=120, pan_deg_per_frame=8.0)).to_sequence()
     result = register_sequence(fast.__getitem__, fast.timestamps, _Truth(), config)
     assert result.keyframes.tolist() == list(range(12)) and result.counts["bridge"] == 0
+
+
+def test_a_keyframe_pair_beyond_the_motion_limits_is_replaced_by_a_closer_frame() -> None:
+    """Video that speeds up eightfold after frame 10 (2 cm, 1 deg a frame, then 16 cm, 8 deg): the keyframe
+    scheduled 5 frames after frame 10 would be 80 cm away; it is refused and the frames after 10 are registered
+    frame to frame, so no pair more than one frame apart moves beyond 1.5x the 10 cm / 10 deg limits."""
+    config = RegisterConfig()
+    config.refine.enabled = False  # the truth needs no refinement
+    room = render_sequence(SyntheticConfig(n_frames=75, width=160, height=120)).to_sequence()
+    speeding_up = room.select([*range(10), *range(10, 75, 8)])
+    result = register_sequence(speeding_up.__getitem__, speeding_up.timestamps, _Truth(), config)
+    poses = speeding_up.ground_truth.poses
+    for i, j in zip(result.keyframes[:-1], result.keyframes[1:], strict=True):
+        motion = invert_pose(poses[i]) @ poses[j]
+        far = np.linalg.norm(motion[:3, 3]) > 0.15 or rotation_angle_deg(motion[:3, :3]) > 15.0
+        assert j - i == 1 or not far, (i, j)
+    assert result.counts["keyframes_refused"] >= 1 and result.counts["bridge"] == 0
+    assert result.keyframes[:3].tolist() == [0, 5, 10]  # the slow part keeps every 5th frame

@@ -64,7 +64,9 @@ def register_sequence(
     track_model = config.tracking.enabled and config.refine.enabled and n >= config.tracking.min_sequence_frames
     builder = GraphBuilder(refined, config, frames, track_model)
     for f, frame in selector:
-        builder.add(f, frame)
+        if not builder.add(f, frame, selector.accepts):
+            builder.counts["keyframes_refused"] += 1
+            continue
         if builder.last_pair is not None:
             selector.observe(*builder.last_pair)
             builder.last_pair = None

@@ -8,6 +8,7 @@ and a long run of failures starts a new segment.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -22,6 +23,9 @@ from recon.stages.register.tracking import ModelTracker
 from recon.types import Edge, Frame
 
 logger = logging.getLogger(__name__)
+
+KeyframeJudge = Callable[[int, int, np.ndarray | None, bool], bool]
+"""(keyframe index, frames after the last keyframe, the pair's T_a_b or None where it failed, refined) -> keep it."""
 
 
 class GraphBuilder:
@@ -44,6 +48,7 @@ class GraphBuilder:
             "odometry_failed": 0,
             "skip_failed": 0,
             "model_tracked": 0,
+            "keyframes_refused": 0,
         }
         self.tracker = ModelTracker(config) if track_model else None
         self.tracked: dict[int, tuple[int, np.ndarray]] = {}  # frames between keyframes tracked against the model
@@ -53,11 +58,12 @@ class GraphBuilder:
         self.last_pair: tuple[int, np.ndarray | None] | None = None
         """(frame gap, T_{k-1}_k or None where it failed) of the last keyframe pair registered (None: none yet)."""
 
-    def add(self, f: int, frame: Frame) -> None:
-        self.descriptors.append(appearance_descriptor(frame))
+    def add(self, f: int, frame: Frame, accepts: KeyframeJudge | None = None) -> bool:
+        """Register keyframe ``f`` to the last one(s) and chain it; False (nothing recorded) where ``accepts``
+        (frame, gap, the pair's ``T_a_b`` or None, refined) refuses the consecutive pair."""
         if not self.keyframes:
             self._start_segment(f, frame, 0)
-            return
+            return True
         prev = self.window[-1]
         segment = self.segments[-1]
         guess = self._constant_velocity(f - prev.index)
@@ -68,6 +74,10 @@ class GraphBuilder:
             consecutive, skip = self.method.estimate_many([(prev, frame), (first, frame)], [guess, None])
         else:
             consecutive = self.method.estimate_many([(prev, frame)], [guess])[0]
+        measured = consecutive.result.T_a_b if consecutive.success else None
+        converged = consecutive.refined or not self.config.refine.enabled
+        if accepts is not None and not accepts(f, f - prev.index, measured, converged):
+            return False
         if self.tracker is not None:
             consecutive, modelled = self._track_model(prev, frame, consecutive)
             if with_skip and not modelled:
@@ -99,13 +109,14 @@ class GraphBuilder:
             self.failures.append({"kind": "tracking_lost", "frames": [prev.index, f], "reason": reason})
             logger.warning("keyframes %d-%d: tracking lost, %s", prev.index, f, reason)
             self._start_segment(f, frame, segment + 1)
-            return
+            return True
         else:
             pose = self.poses[-1] @ guess
             self._bridge(prev.index, f, guess, consecutive.result.reason)
         if consecutive.success or (skip is not None and skip.success):
             self.last_linked = f
         self._append(f, frame, segment, pose)
+        return True
 
     def _track_model(self, prev: Frame, frame: Frame, estimate: EdgeEstimate) -> tuple[EdgeEstimate, bool]:
         """Track the frames after keyframe ``prev`` up to keyframe ``frame`` against the model.
@@ -158,6 +169,7 @@ class GraphBuilder:
         self._append(f, frame, segment, np.eye(4))
 
     def _append(self, f: int, frame: Frame, segment: int, pose: np.ndarray) -> None:
+        self.descriptors.append(appearance_descriptor(frame))
         self.keyframes.append(f)
         self.segments.append(segment)
         self.poses.append(pose)

@@ -7,6 +7,7 @@ pose of every frame it tracked against its keyframe.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator
 
 import numpy as np
@@ -17,6 +18,8 @@ from recon.framecache import FrameGetter, valid_depth_pixels
 from recon.geometry import rotation_angle_deg
 from recon.odometry import refine_pose
 from recon.types import Frame
+
+logger = logging.getLogger(__name__)
 
 _HYSTERESIS = 1.5
 """``adaptive``: the interval shrinks only when the motion over it exceeds the limits by this factor."""
@@ -39,6 +42,8 @@ class KeyframeSelector:
         self.tracked: dict[int, tuple[int, np.ndarray]] = {}
         self.interval = 1
         """``adaptive``: frames from this keyframe to the next (first set by ``_probe_motion``)."""
+        self._refused: set[tuple[int, int]] = set()
+        self._retreat_to: int | None = None
 
     def observe(self, gap: int, T_prev_key: np.ndarray | None) -> None:
         """``adaptive``: the keyframe pair just registered, ``gap`` frames apart, moved by ``T_prev_key`` (None: it
@@ -46,18 +51,44 @@ class KeyframeSelector:
         ``keyframes.translation`` and ``keyframes.rotation_deg``, between 1 and ``keyframes.every`` (it grows to that at
         once but shrinks only when the motion over the current interval exceeds the limits by ``_HYSTERESIS``); a
         failed pair halves it, so a recording whose frames are far apart is registered frame to frame."""
-        kf = self.config.keyframes
         if T_prev_key is None:
             self.interval = max(1, self.interval // 2)
             return
-        per_frame_t = float(np.linalg.norm(T_prev_key[:3, 3])) / max(gap, 1)
-        per_frame_r = rotation_angle_deg(T_prev_key[:3, :3]) / max(gap, 1)
-        fits = min(kf.translation / max(per_frame_t, 1e-9), kf.rotation_deg / max(per_frame_r, 1e-9))
-        target = int(np.clip(np.floor(fits), 1, kf.every))
+        fits = self._frames_within_limits(gap, T_prev_key)
+        target = int(np.clip(np.floor(fits), 1, self.config.keyframes.every))
         # A spacing within half again of the limits is kept: handheld speed varies from pair to pair, and a spacing
         # that follows each pair's speed cost RedKitchen every 2nd frame 3.06 -> 3.50 cm.
         if target >= self.interval or fits * _HYSTERESIS < self.interval:
             self.interval = target
+
+    def accepts(self, f: int, gap: int, T_prev_key: np.ndarray | None, refined: bool) -> bool:
+        """``adaptive``: whether keyframe ``f``, registered ``gap`` frames after the last one with motion
+        ``T_prev_key`` (None: failed; ``refined``: the dense refinement converged), is kept. A pair more than one
+        frame apart that failed, whose refinement did not converge, or whose motion exceeds the limits by
+        ``_HYSTERESIS`` is refused (once per pair): the selector then yields a frame closer to the last keyframe,
+        at the spacing the motion allows (half the gap where no refined motion was measured), instead of leaving a
+        weak pair in the graph (SUN3D fragment-1 every 5th frame: keyframes 10 and 15 original frames apart, ATE
+        3.88 cm; with the refusal 2.68). Other policies keep every keyframe."""
+        if self.config.keyframes.policy != "adaptive" or gap <= 1 or (f - gap, f) in self._refused:
+            return True
+        if T_prev_key is not None and refined:
+            fits = self._frames_within_limits(gap, T_prev_key)
+            if fits * _HYSTERESIS >= gap:
+                return True
+            self.interval = int(np.clip(np.floor(fits), 1, gap - 1))
+        else:
+            self.interval = max(1, gap // 2)
+        self._refused.add((f - gap, f))
+        self._retreat_to = f - gap + self.interval
+        logger.debug("keyframe %d refused (%d frames after the last one); %d frames instead", f, gap, self.interval)
+        return False
+
+    def _frames_within_limits(self, gap: int, T_prev_key: np.ndarray) -> float:
+        """How many frames of the motion per frame of ``T_prev_key`` (over ``gap`` frames) fit the limits."""
+        kf = self.config.keyframes
+        per_frame_t = float(np.linalg.norm(T_prev_key[:3, 3])) / max(gap, 1)
+        per_frame_r = rotation_angle_deg(T_prev_key[:3, :3]) / max(gap, 1)
+        return min(kf.translation / max(per_frame_t, 1e-9), kf.rotation_deg / max(per_frame_r, 1e-9))
 
     def usable(self, index: int) -> tuple[bool, Frame | None]:
         frame = self.frames(index)
@@ -88,7 +119,12 @@ class KeyframeSelector:
 
     def _adaptive(self) -> Iterator[tuple[int, Frame]]:
         f, last = 0, -1
-        while f < self.n:
+        while True:
+            if f >= self.n:  # end on the last usable frame, so that no frame lies past the last keyframe
+                end = self._last_usable_index(last)
+                if end is None:
+                    return
+                f = end
             ok, frame = self.usable(f)
             if not ok:
                 f += 1
@@ -96,10 +132,13 @@ class KeyframeSelector:
             assert frame is not None
             if last < 0:
                 self._probe_motion(f, frame)
+            self._retreat_to = None
+            yield f, frame  # the caller registers it, asks accepts() and calls observe() before the next one
+            if self._retreat_to is not None:
+                f = self._retreat_to
+                continue
             last = f
-            yield f, frame  # the caller registers it and calls observe() before the next one is chosen
             f += self.interval
-        yield from self._last_usable(last)
 
     def _probe_motion(self, f: int, frame: Frame) -> None:
         """The first interval, from RGB-D odometry of frame f to the next frame (a probe, not a keyframe pair): a
@@ -115,13 +154,19 @@ class KeyframeSelector:
 
     def _last_usable(self, last: int) -> Iterator[tuple[int, Frame]]:
         """The last usable frame after keyframe ``last``, if any, so that no frame lies past the last keyframe."""
+        end = self._last_usable_index(last)
+        if end is not None:
+            frame = self.frames(end)
+            assert frame is not None
+            yield end, frame
+
+    def _last_usable_index(self, last: int) -> int | None:
+        """The last usable frame after frame ``last`` (None: there is none); frames already known unusable are
+        not read again."""
         for f in range(self.n - 1, last, -1):
-            if self.status[f] == -1:
-                ok, frame = self.usable(f)
-                if ok:
-                    assert frame is not None
-                    yield f, frame
-                    return
+            if self.status[f] != 0 and self.usable(f)[0]:
+                return f
+        return None
 
     def _by_motion(self) -> Iterator[tuple[int, Frame]]:
         cfg = self.config
