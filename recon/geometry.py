@@ -15,6 +15,26 @@ def nearest_indices(src: int, dst: int) -> np.ndarray:
     return np.clip(np.floor((np.arange(dst) + 0.5) * src / dst), 0, src - 1).astype(np.int64)
 
 
+def sampled_intrinsics(intrinsics: Intrinsics, rows: np.ndarray, cols: np.ndarray) -> Intrinsics:
+    """Intrinsics of the image made of the source pixels ``rows`` x ``cols`` (e.g. ``nearest_indices``).
+
+    A nearest-pixel subsampling by an even factor cannot hit the new pixel centres of ``Intrinsics.scaled``: it
+    lands half a source pixel off them (a quarter of a pixel at half size: 5 mm at 2.5 m and 160 pixels wide), so
+    the focal length and principal point are those of the pixels actually taken (a least-squares line through
+    ``rows`` and ``cols``, exact for an even spacing).
+    """
+    (ax, bx), (ay, by) = (np.polyfit(np.arange(len(i)), i, 1) if len(i) > 1 else (1.0, i[0]) for i in (cols, rows))
+    return Intrinsics(
+        fx=intrinsics.fx / ax,
+        fy=intrinsics.fy / ay,
+        cx=(intrinsics.cx - bx) / ax,
+        cy=(intrinsics.cy - by) / ay,
+        width=len(cols),
+        height=len(rows),
+        distortion=intrinsics.distortion,
+    )
+
+
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(4, 4) pose from rotation R (3, 3) and translation t (3,)."""
     T = np.eye(4)

@@ -18,7 +18,7 @@ import numpy as np
 import open3d as o3d
 
 from recon.config import RefineConfig, refine_stages
-from recon.geometry import backproject, invert_pose, nearest_indices, rotation_angle_deg
+from recon.geometry import backproject, invert_pose, nearest_indices, rotation_angle_deg, sampled_intrinsics
 from recon.types import Frame
 
 __all__ = ["CloudCache", "Refinement", "pair_depth_max", "refine_pose", "subsample_frame"]
@@ -58,15 +58,17 @@ def subsample_frame(frame: Frame, scale: float, depth_max: float) -> tuple[np.nd
     """(colour (h, w, 3) uint8, depth (h, w) float32 metres with 0 invalid, Intrinsics) of a frame at ``scale``.
 
     Depth is subsampled at the nearest pixel (averaging would invent depths at edges), colour area-averaged;
-    the intrinsics follow ``Intrinsics.scaled`` (pixel centres at integer coordinates).
+    the intrinsics are those of the depth pixels taken (``sampled_intrinsics``; pixel centres at integer
+    coordinates).
     """
     color, depth, intr = frame.color, np.asarray(frame.depth, dtype=np.float32), frame.intrinsics
     h0, w0 = depth.shape
     if scale != 1.0:
         w, h = max(int(round(w0 * scale)), 8), max(int(round(h0 * scale)), 8)
-        depth = depth[np.ix_(nearest_indices(h0, h), nearest_indices(w0, w))]
+        rows, cols = nearest_indices(h0, h), nearest_indices(w0, w)
+        depth = depth[np.ix_(rows, cols)]
         color = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
-        intr = intr.scaled(w, h)
+        intr = sampled_intrinsics(intr, rows, cols)
     depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= depth_max), depth, np.float32(0.0))
     return color, depth, intr
 

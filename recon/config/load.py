@@ -213,6 +213,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "register.refine.icp.voxels", len(icp.voxels) > 0 and min(icp.voxels) > 0, "positive sizes, metres"
     yield "register.refine.icp.distance", icp.distance > 0, "> 0"
     yield "register.check.stride", reg.check.stride >= 1, ">= 1"
+    yield "register.tracking.every", reg.tracking.every >= 1, ">= 1"
     noise = reg.noise
     for name in ("translation", "translation_unrefined", "bridge_translation", "bridge_rotation_deg"):
         yield f"register.noise.{name}", getattr(noise, name) > 0, "> 0"
@@ -220,6 +221,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "fuse.block_resolution", fuse.block_resolution >= 2, ">= 2"
     yield "fuse.block_count", fuse.block_count >= 1, ">= 1"
     yield "fuse.every_kth", fuse.every_kth >= 1, ">= 1"
+    yield "fuse.width", fuse.width == 0 or fuse.width >= 16, "0 (the images' own) or >= 16 pixels"
     yield "fuse.depth_min", 0 <= fuse.depth_min < fuse.depth_max, "0 <= fuse.depth_min < fuse.depth_max"
     yield "fuse.trunc_voxel_multiplier", fuse.trunc_voxel_multiplier > 0, "> 0"
     yield "fuse.moving_neighbours", all(d >= 1 for d in fuse.moving_neighbours), "frame distances >= 1 (empty = off)"

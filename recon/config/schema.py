@@ -226,6 +226,9 @@ class FuseConfig:
     """Depth outside [depth_min, depth_max] metres is ignored."""
     every_kth: int = 1
     """Integrate every k-th frame only."""
+    width: int = 0
+    """Integrate the images subsampled to this width (depth at the nearest pixel, colour area-averaged; 0 or at least
+    the images' width: as they are)."""
     weight_threshold: float = 3.0
     """Mesh only voxels observed at least this many times; where fewer than twice this many frames are fused, by at
     least half of them (so a recording of three keyframes still gives a mesh)."""
@@ -383,6 +386,9 @@ class TrackingConfig:
     into the band behind objects."""
     min_frames: int = 10
     """A model of fewer frames tracks and grows, but its poses are not used yet."""
+    every: int = 1
+    """Of the frames between two keyframes every ``every``-th is tracked and fused (the keyframe always is); the
+    others are interpolated."""
     voxel_size: float = 0.01
     """The model TSDF's voxel size in metres ..."""
     trunc_voxel_multiplier: float = 8.0

@@ -27,6 +27,7 @@ from recon.config import FuseConfig
 from recon.dynamic import moving_pixels
 from recon.errors import ReconError
 from recon.framecache import FrameCache, valid_depth_pixels
+from recon.odometry import subsample_frame
 from recon.tsdf import TsdfVolume
 from recon.types import Frame, Intrinsics, Mesh
 
@@ -202,6 +203,7 @@ def _integrate_stream(
 ) -> tuple[int, int]:
     """Integrate every ``every_kth`` frame; returns (frames integrated, frames skipped for lack of depth)."""
     total = len(range(0, len(poses), config.every_kth))
+    scale = config.width / intrinsics.width if 0 < config.width < intrinsics.width else 1.0
     seen = integrated = skipped = 0
     for index, frame in enumerate(frames):
         seen = index + 1
@@ -210,7 +212,10 @@ def _integrate_stream(
         if index % config.every_kth:
             continue
         color, depth = _frame_arrays(frame, intrinsics, index)
-        if volume.integrate(color, depth, poses[index], intrinsics):
+        intr = intrinsics
+        if scale != 1.0:
+            color, depth, intr = subsample_frame(Frame(index, 0.0, color, depth, intrinsics), scale, config.depth_max)
+        if volume.integrate(color, depth, poses[index], intr):
             integrated += 1
         else:
             skipped += 1

@@ -85,6 +85,17 @@ def test_fscore_on_the_observed_region(sequence: SyntheticSequence, mesh: Mesh) 
     assert metrics["fscore"] > 0.9
 
 
+def test_images_subsampled_for_fusion_give_the_same_surface(sequence: SyntheticSequence) -> None:
+    """``fuse.width`` half the images' width (160 of 320 pixels, each under a voxel at these depths): vertices as
+    close to the true surface, and the observed region as complete."""
+    half = dataclasses.replace(CONFIG, width=160)
+    mesh = fuse_frames(zip(sequence.colors, sequence.depths, strict=True), sequence.poses, sequence.intrinsics, half)
+    distance = surface_distance(sequence, mesh.vertices)
+    assert distance.mean() < 0.15 * VOXEL and np.percentile(distance, 95) < 0.5 * VOXEL
+    metrics = mesh_accuracy_completeness(mesh.vertices, observed_points(sequence, DEPTH_MAX), threshold=0.05)
+    assert metrics["recall"] > 0.9 and metrics["precision"] > 0.95
+
+
 def test_colours_match_the_rendered_images(sequence: SyntheticSequence, mesh: Mesh) -> None:
     errors = []
     for k in (0, 15, 29):

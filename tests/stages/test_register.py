@@ -280,6 +280,21 @@ def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_betwee
     assert untracked.counts["skip"] > 0 == result.counts["skip"]  # model-tracked edges replace the skip edges
 
 
+def test_tracking_every_second_frame_still_gives_model_edges(noisy_room: SyntheticSequence) -> None:
+    """``tracking.every=2``: of the frames between keyframes only those an even number of frames after their
+    keyframe are tracked (and fused); every consecutive keyframe edge still comes from the model, near the truth."""
+    seq = noisy_room.to_sequence()
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=1, every=2), keyframes=EVERY_5)
+    result = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), config)
+    odometry = [e for e in result.edges if e.kind == "odometry"]
+    assert len(odometry) == len(result.keyframes) - 1 == result.counts["model_tracked"]
+    assert set(result.tracked_frames.tolist()) == {f for f in range(31) if f % 5 in (2, 4)}
+    poses = noisy_room.poses
+    for e in odometry:
+        metres, degrees = pose_error(e.T_i_j, invert_pose(poses[e.i]) @ poses[e.j])
+        assert metres < 0.025 and degrees < 0.5, (e.i, e.j, metres, degrees)
+
+
 def test_a_young_model_tracks_but_its_poses_are_not_used(noisy_room: SyntheticSequence) -> None:
     """Until the model holds ``tracking.min_frames`` frames, edges stay frame to frame and the frames between are
     left to interpolation; from then on the model's poses are used."""

@@ -137,6 +137,8 @@ class GraphBuilder:
         step = scale_motion(estimate.result.T_a_b, 1.0 / (frame.index - prev.index))
         for g in range(prev.index + 1, frame.index):
             T_model = T_model @ step
+            if (g - prev.index) % self.config.tracking.every:
+                continue
             between = self.frames(g)
             if between is not None and valid_depth_pixels(between) >= self.config.keyframes.min_depth_pixels:
                 mature = tracker.mature
