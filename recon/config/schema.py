@@ -286,8 +286,8 @@ class KeyframeConfig:
     """``adaptive``: the frames between keyframes follow the motion of the last registered keyframe pair: the most
     (up to ``every``) that keep it within ``translation`` / ``rotation_deg`` (shrinking only past 1.5x of them),
     halved after a failed pair; a keyframe whose pair fails, does not converge or moves past 1.5x the limits is
-    refused and a closer frame registered instead, so that 30 fps video keeps every ``every``-th frame and a recording of far-apart
-    frames is registered frame to frame;
+    refused and a closer frame registered instead, so that 30 fps video keeps every ``every``-th frame and a
+    recording of far-apart frames is registered frame to frame;
     ``every_n``: every ``every``-th frame; ``motion``: a new keyframe when the motion tracked by RGB-D odometry
     since the last one exceeds ``translation`` / ``rotation_deg`` or its depth overlap drops below ``min_overlap``."""
     every: int = 5
