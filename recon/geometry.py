@@ -23,7 +23,7 @@ def sampled_intrinsics(intrinsics: Intrinsics, rows: np.ndarray, cols: np.ndarra
     the focal length and principal point are those of the pixels actually taken (a least-squares line through
     ``rows`` and ``cols``, exact for an even spacing).
     """
-    (ax, bx), (ay, by) = (np.polyfit(np.arange(len(i)), i, 1) if len(i) > 1 else (1.0, i[0]) for i in (cols, rows))
+    (ax, bx), (ay, by) = (_line(np.asarray(i, dtype=np.float64)) for i in (cols, rows))
     return Intrinsics(
         fx=intrinsics.fx / ax,
         fy=intrinsics.fy / ay,
@@ -33,6 +33,17 @@ def sampled_intrinsics(intrinsics: Intrinsics, rows: np.ndarray, cols: np.ndarra
         height=len(rows),
         distortion=intrinsics.distortion,
     )
+
+
+def _line(values: np.ndarray) -> tuple[float, float]:
+    """(slope, intercept) of the least-squares line through (k, values[k]); plain arithmetic, not LAPACK, whose
+    thread pool would compete with Open3D's for the cores on every subsampled frame."""
+    if len(values) < 2:
+        return 1.0, float(values[0])
+    k = np.arange(len(values), dtype=np.float64)
+    dk = k - k.mean()
+    slope = float((dk * (values - values.mean())).sum() / (dk * dk).sum())
+    return slope, float(values.mean() - slope * k.mean())
 
 
 def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
