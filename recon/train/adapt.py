@@ -201,6 +201,7 @@ def _adapt(
         seconds = time.perf_counter() - start
         return AdaptResult("", init, 0, seconds=seconds, adopted=False, reason=reason, budget_seconds=budget)
     check = GeometricCheck(config.register.check)
+    min_steps = min(tcfg.min_steps, tcfg.steps)
     gap, gap_pass = overlapping_gap(model, sequence, inputs, tcfg, check, mcfg.seed)
     pairs = evaluation_pairs(len(sequence), gap, tcfg.val_pairs)
     t0 = time.perf_counter()
@@ -221,10 +222,13 @@ def _adapt(
         init_checkpoint=init_checkpoint,
         held_out={(0, f) for pair in pairs for f in pair},
         max_seconds=budget - (time.perf_counter() - start) - evaluation_s,  # room for the evaluation after
+        min_steps=min_steps,
     )
-    after_model = model_from_checkpoint(load_checkpoint(trained.model_path, MODEL_VERSION))
-    after = evaluate_model(after_model, sequence, pairs, mcfg.seed, check, inputs)
-    reason = adoption_problem(before, after, trained.steps, min(tcfg.min_steps, tcfg.steps), tcfg.adopt_min_gain)
+    after: dict[str, float] = {}
+    if trained.steps >= min_steps:  # else not adopted whatever the loss: no second evaluation
+        after_model = model_from_checkpoint(load_checkpoint(trained.model_path, MODEL_VERSION))
+        after = evaluate_model(after_model, sequence, pairs, mcfg.seed, check, inputs)
+    reason = adoption_problem(before, after, trained.steps, min_steps, tcfg.adopt_min_gain)
     result = AdaptResult(
         model_path=str(trained.model_path),
         init=init,

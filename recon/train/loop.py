@@ -237,6 +237,7 @@ def train(
     init_checkpoint: str | Path | None = None,
     held_out: set[tuple[int, int]] | None = None,
     max_seconds: float | None = None,
+    min_steps: int = 0,
 ) -> TrainResult:
     """Train the model on ``sequences`` for ``config.train.steps`` steps, writing into ``out_dir``.
 
@@ -248,7 +249,9 @@ def train(
     when there is no checkpoint to resume from (fine-tuning, e.g. the shipped weights); its architecture
     must match the model config. held_out: (sequence, frame) no training pair uses (``PairSampler``).
     max_seconds: stop (checkpointed, ``TrainResult.steps`` below ``train.steps``) before a step that would end
-    later than this many seconds after the first one began (which always runs).
+    later than this many seconds after the first one began (which always runs); with ``min_steps``, also as soon as
+    the steps done and those the rest of ``max_seconds`` buys at the mean step time fall short of it (a caller that
+    needs that many would not use the result: on a shared machine a step can take 3x its timed probe).
     Raises ReconError for a sequence shorter than the frame gap, CheckpointError for a checkpoint
     that does not belong to this run.
     """
@@ -300,9 +303,12 @@ def train(
     start_step, last_val = step, None
     while step < tcfg.steps:
         if max_seconds is not None and step > start_step:
-            per_step = (time.perf_counter() - t_start) / (step - start_step)
-            if time.perf_counter() - t_start + per_step > max_seconds:
-                logger.info("training stops at step %d of %d: %.1f s budget spent", step, tcfg.steps, max_seconds)
+            elapsed = time.perf_counter() - t_start
+            per_step = elapsed / (step - start_step)
+            short = step + (max_seconds - elapsed) / per_step < min_steps
+            if elapsed + per_step > max_seconds or short:
+                why = f"cannot reach {min_steps} steps" if short else "budget spent"
+                logger.info("training stops at step %d of %d: %s (%.1f s budget)", step, tcfg.steps, why, max_seconds)
                 save_checkpoint(ckpt_path, payload(step, with_optimizer=True))
                 break
         triples = sampler.sample(tcfg.batch_size, generator)

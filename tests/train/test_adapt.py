@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import torch
@@ -76,6 +77,20 @@ def test_training_stops_at_its_time_budget(tmp_path: Path) -> None:
     config = Config(model=SMALL, train=TrainConfig(steps=50, batch_size=1, frame_gap=4, device="cpu", val_every=0))
     result = train([_room(n_frames=12)], config, tmp_path / "run", max_seconds=0.0)
     assert result.steps == 1 and result.model_path.is_file()
+
+
+def test_training_that_cannot_reach_its_minimum_steps_stops_at_once(tmp_path: Path) -> None:
+    """A budget that buys far fewer than ``min_steps`` steps stops after the first step (its result would not be
+    adopted) instead of spending the whole budget; the same budget without a minimum trains on."""
+    config = Config(model=SMALL, train=TrainConfig(steps=50, batch_size=1, frame_gap=4, device="cpu", val_every=0))
+    sequence = _room(n_frames=12)
+    probe = time.perf_counter()
+    train([sequence], config, tmp_path / "probe", max_seconds=0.0)
+    budget = 4 * (time.perf_counter() - probe)  # a few steps' worth
+    result = train([sequence], config, tmp_path / "short", max_seconds=budget, min_steps=1000)
+    assert result.steps == 1
+    unbounded = train([sequence], config, tmp_path / "long", max_seconds=budget)
+    assert unbounded.steps > 1
 
 
 def test_adoption_needs_steps_a_lower_loss_and_no_lower_pass_rate() -> None:
