@@ -217,6 +217,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     noise = reg.noise
     for name in ("translation", "translation_unrefined", "bridge_translation", "bridge_rotation_deg"):
         yield f"register.noise.{name}", getattr(noise, name) > 0, "> 0"
+    yield "loops.candidates_per_keyframe", c.loops.candidates_per_keyframe >= 0, ">= 0 (0 = off)"
     yield "fuse.voxel_size", fuse.voxel_size > 0, "> 0 metres"
     yield "fuse.block_resolution", fuse.block_resolution >= 2, ">= 2"
     yield "fuse.block_count", fuse.block_count >= 1, ">= 1"

@@ -264,6 +264,10 @@ class LoopConfig:
     the square root of the frames between the two: a revisit after a long excursion bounds more drift)."""
     max_candidates: int = 200
     """At most this many candidates in all, taken alternately from the best appearance and proximity ones."""
+    candidates_per_keyframe: float = 0.5
+    """... and at most this many per keyframe (0 = off), so that the budget follows the trajectory's length: past
+    it the kitchen gained nothing (RedKitchen 100 of 200 candidates 2.73 cm against 3.01; every 2nd frame 50 of 93
+    2.94 against 3.04) and the loops stage's time grows with every candidate."""
     min_confidence: float = 0.3
     """A loop's registration confidence (inlier ratio) must reach this."""
     max_estimate_translation: float = 0.0

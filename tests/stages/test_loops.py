@@ -17,7 +17,7 @@ from recon.descriptors import appearance_descriptor, appearance_descriptors, nor
 from recon.errors import ConfigError
 from recon.geometry import invert_pose, make_pose, relative_pose, rotation_angle_deg, so3_exp
 from recon.pairwise import make_method
-from recon.stages.loops.candidates import LoopCandidate, find_candidates, score_candidates
+from recon.stages.loops.candidates import LoopCandidate, candidate_budget, find_candidates, score_candidates
 from recon.stages.loops.verify import verify_candidates
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, PairResult, Sequence
@@ -160,6 +160,18 @@ def test_candidate_rules_gap_dedup_cap_and_ids() -> None:
     assert find_candidates(None, poses, ids, config) == [(0, 70)]
     with pytest.raises(ValueError, match="disagree"):
         find_candidates(desc, poses[:5], ids, config)
+
+
+def test_the_candidate_budget_follows_the_number_of_keyframes(loop: SyntheticSequence) -> None:
+    """Half a candidate per keyframe by default, within ``max_candidates``; the best-ranked ones are kept."""
+    every = find_candidates(None, loop.poses, None, LoopConfig(max_candidates=0))
+    n = len(loop.poses)
+    assert len(every) > n // 2  # enough revisits for the budget to bite
+    assert candidate_budget(n, LoopConfig()) == min(200, int(np.ceil(n / 2)))
+    budgeted = find_candidates(None, loop.poses, None, LoopConfig())
+    assert budgeted == every[: candidate_budget(n, LoopConfig())]
+    assert len(find_candidates(None, loop.poses, None, LoopConfig(candidates_per_keyframe=0))) == min(200, len(every))
+    assert candidate_budget(3, LoopConfig()) == 2 and candidate_budget(1000, LoopConfig()) == 200
 
 
 def test_proximity_rank_prefers_long_excursions_under_drift() -> None:

@@ -52,7 +52,7 @@ def find_candidates(
     None to skip appearance. poses: (N, 4, 4) current ``T_world_cam`` estimate per keyframe
     (camera-to-world, metres) or None to skip proximity. keyframe_ids: (N,) frame index of each keyframe
     (None: 0 .. N-1). Pairs closer than ``config.min_frame_gap`` in frame index are never proposed.
-    Deduplicated and capped at ``config.max_candidates``; see ``score_candidates`` for the details.
+    Deduplicated and capped at ``candidate_budget``; see ``score_candidates`` for the details.
     """
     return [(c.i, c.j) for c in score_candidates(descriptors, poses, keyframe_ids, config)]
 
@@ -75,7 +75,7 @@ def score_candidates(
     desc = normalize_descriptors(descriptors) if descriptors is not None else None
     appearance = _appearance_pairs(desc, ids, config) if desc is not None else []
     proximity = _proximity_pairs(np.asarray(poses, dtype=np.float64), ids, config) if poses is not None else []
-    ranked = _merge_alternately(appearance, proximity, config.max_candidates)
+    ranked = _merge_alternately(appearance, proximity, candidate_budget(n, config))
     out = [_describe(a, b, source, desc, poses, ids) for a, b, source in ranked]
     logger.info(
         "loop candidates: %d (%d by appearance, %d by proximity before merging) among %d keyframes",
@@ -85,6 +85,15 @@ def score_candidates(
         n,
     )
     return out
+
+
+def candidate_budget(n_keyframes: int, config: LoopConfig) -> int:
+    """How many candidates ``n_keyframes`` keyframes get: at most ``max_candidates`` (0: no cap at all) and at most
+    ``candidates_per_keyframe`` per keyframe (at least one)."""
+    per = config.candidates_per_keyframe
+    if config.max_candidates <= 0 or per <= 0:
+        return config.max_candidates
+    return min(config.max_candidates, max(1, int(np.ceil(per * n_keyframes))))
 
 
 def _count(descriptors: np.ndarray | None, poses: np.ndarray | None, keyframe_ids: Any) -> int:
