@@ -266,8 +266,9 @@ class LoopConfig:
     """At most this many candidates in all, taken alternately from the best appearance and proximity ones."""
     candidates_per_keyframe: float = 0.5
     """... and at most this many per keyframe (0 = off), so that the budget follows the trajectory's length: past
-    it the kitchen gained nothing (RedKitchen 100 of 200 candidates 2.73 cm against 3.01; every 2nd frame 50 of 93
-    2.94 against 3.04) and the loops stage's time grows with every candidate."""
+    it the kitchen gained nothing (the same register result re-verified: RedKitchen 50 / 100 / 150 / 200 of 200
+    candidates 3.01 / 2.73 / 3.18 / 3.01 cm; every 2nd frame 25 / 50 / 93 of 93: 2.88 / 2.94 / 3.04) and the loops
+    stage's time grows with every candidate."""
     min_confidence: float = 0.3
     """A loop's registration confidence (inlier ratio) must reach this."""
     max_estimate_translation: float = 0.0

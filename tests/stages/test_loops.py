@@ -17,8 +17,10 @@ from recon.descriptors import appearance_descriptor, appearance_descriptors, nor
 from recon.errors import ConfigError
 from recon.geometry import invert_pose, make_pose, relative_pose, rotation_angle_deg, so3_exp
 from recon.pairwise import make_method
+from recon.stages.loops import detect_loops
 from recon.stages.loops.candidates import LoopCandidate, candidate_budget, find_candidates, score_candidates
 from recon.stages.loops.verify import verify_candidates
+from recon.stages.register import RegisterResult
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, PairResult, Sequence
 
@@ -305,3 +307,26 @@ def test_verify_refines_the_estimate_where_the_method_fails(loop: SyntheticSeque
     off = LoopConfig(guess_from_estimate=False)
     (plain,) = verify_candidates(sequence, [(0, 133)], method, drifted, off, keyframe_ids=ids)
     assert not plain.accepted and "no luck" in plain.reason
+
+
+def test_the_loops_stage_verifies_no_more_candidates_than_its_budget(
+    loop: SyntheticSequence, sequence: Sequence
+) -> None:
+    """``detect_loops`` on every 4th frame of the loop as keyframes (ground-truth poses): the candidates left after
+    neighbour suppression are all verified without a per-keyframe budget, and only the best-ranked within it."""
+    keyframes = np.arange(0, N_FRAMES, 4)
+    register = RegisterResult(
+        keyframes=keyframes,
+        segment=np.zeros(len(keyframes), dtype=np.int64),
+        initial_poses=loop.poses[keyframes],
+        edges=[],
+        descriptors=appearance_descriptors(loop.colors[keyframes]),
+        frame_status=np.ones(N_FRAMES, dtype=np.int8),
+    )
+    method = make_method("identity")
+    every = detect_loops(sequence.__getitem__, register, method, LoopConfig(candidates_per_keyframe=0))
+    assert every.candidates >= 3
+    budget = 2 / len(keyframes)  # two candidates
+    few = detect_loops(sequence.__getitem__, register, method, LoopConfig(candidates_per_keyframe=budget))
+    assert few.candidates == len(few.edges) == 2
+    assert [(e.i, e.j) for e in few.edges] == [(e.i, e.j) for e in every.edges[:2]]

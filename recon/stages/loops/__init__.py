@@ -2,8 +2,9 @@
 
 ``detect_loops`` scores candidates (``candidates.score_candidates``: appearance descriptors and proximity in the
 chained estimate) within each segment (segments have unrelated world frames), suppresses near-duplicates
-(``suppress_neighbours``), and verifies at most ``loops.max_candidates`` of them (``verify.verify_candidates``:
-registration by the register stage's refined method and the one geometric check).
+(``suppress_neighbours``), and verifies at most ``candidates.candidate_budget`` of them (``loops.max_candidates``,
+and ``loops.candidates_per_keyframe`` per keyframe; ``verify.verify_candidates``: registration by the register
+stage's refined method and the one geometric check).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 from recon.config import CheckConfig, LoopConfig
 from recon.framecache import FrameGetter
 from recon.pairwise.base import PairwiseMethod
-from recon.stages.loops.candidates import LoopCandidate, score_candidates
+from recon.stages.loops.candidates import LoopCandidate, candidate_budget, score_candidates
 from recon.stages.loops.verify import LoopEdge, verify_candidates
 from recon.stages.register import RegisterResult
 
@@ -65,8 +66,9 @@ def detect_loops(
             register.descriptors[pos], register.initial_poses[pos], register.keyframes[pos], uncapped
         )
         candidates += suppress_neighbours(ranked, max(config.min_frame_gap // 2, 1))
-    if config.max_candidates > 0:
-        candidates = candidates[: config.max_candidates]
+    budget = candidate_budget(len(register.keyframes), config)
+    if budget > 0:
+        candidates = candidates[:budget]
     edges = verify_candidates(
         frames, candidates, method, register.initial_poses, config, check, register.keyframes, progress
     )
