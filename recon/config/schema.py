@@ -1,8 +1,7 @@
 """The configuration schema: one dataclass per section, defaults in code, choices as ``Literal`` types.
 
-Each docstring says what a key does; why a default is what it is (the measurements) is in the benchmark READMEs
-(``pipelines/reconstruct/README.md``, "Why the defaults are what they are"). Values are checked once, when the
-configuration is loaded (``recon.config.load``).
+Each docstring says what a key does; why a default is what it is is in the benchmark READMEs (``pipelines/``).
+Values are checked once, when the configuration is loaded (``recon.config.load``).
 """
 
 from __future__ import annotations
@@ -216,19 +215,17 @@ class FuseConfig:
     trunc_voxel_multiplier: float = 8.0
     """Truncation band in voxels (8 x 1 cm = 8 cm)."""
     moving_neighbours: list[int] = field(default_factory=lambda: [5, 10, 20, 40])
-    """Each fused frame's pixels that the frames this many frames before and after it (registered, in the main
-    segment) see through are moving things and are not fused (``recon.dynamic``); empty = off. Near frames find fast
-    movers, far ones the slow, who still cover much of their own place 10 frames on."""
+    """Pixels that the frames this many before and after see through are moving things, not fused (``recon.dynamic``;
+    empty = off): near frames find fast movers, far ones the slow, who still cover their place 10 frames on."""
     moving_tolerance: float = 0.1
     """... seen through: the other frame's depth lies this many metres (or 5% of the distance) beyond the pixel."""
     depth_min: float = 0.1
     depth_max: float = 3.0
     """Depth outside [depth_min, depth_max] metres is ignored."""
     every_kth: int = 1
-    """Integrate every k-th frame only."""
+    """Integrate every k-th frame only ..."""
     width: int = 0
-    """Integrate the images subsampled to this width (depth at the nearest pixel, colour area-averaged; 0 or at least
-    the images' width: as they are)."""
+    """... subsampled to this width (``recon.odometry.subsample_frame``; 0: as they are)."""
     weight_threshold: float = 3.0
     """Mesh only voxels observed at least this many times; where fewer than twice this many frames are fused, by at
     least half of them (so a recording of three keyframes still gives a mesh)."""
@@ -265,10 +262,8 @@ class LoopConfig:
     max_candidates: int = 200
     """At most this many candidates in all, taken alternately from the best appearance and proximity ones."""
     candidates_per_keyframe: float = 0.5
-    """... and at most this many per keyframe (0 = off), so that the budget follows the trajectory's length: past
-    it the kitchen gained nothing (the same register result re-verified: RedKitchen 50 / 100 / 150 / 200 of 200
-    candidates 3.01 / 2.73 / 3.18 / 3.01 cm; every 2nd frame 25 / 50 / 93 of 93: 2.88 / 2.94 / 3.04) and the loops
-    stage's time grows with every candidate."""
+    """... and at most this many per keyframe (0 = off): the budget follows the trajectory's length (past it the
+    kitchen gained nothing: ``pipelines/reconstruct/README.md``, 2026-12-21)."""
     min_confidence: float = 0.3
     """A loop's registration confidence (inlier ratio) must reach this."""
     max_estimate_translation: float = 0.0
@@ -288,13 +283,12 @@ class KeyframeConfig:
     """``register.keyframes``: which frames are keyframes."""
 
     policy: Literal["adaptive", "every_n", "motion"] = "adaptive"
-    """``adaptive``: the frames between keyframes follow the motion of the last registered keyframe pair: the most
-    (up to ``every``) that keep it within ``translation`` / ``rotation_deg`` (shrinking only past 1.5x of them),
-    halved after a failed pair; a keyframe whose pair fails, does not converge or moves past 1.5x the limits is
-    refused and a closer frame registered instead, so that 30 fps video keeps every ``every``-th frame and a
-    recording of far-apart frames is registered frame to frame;
-    ``every_n``: every ``every``-th frame; ``motion``: a new keyframe when the motion tracked by RGB-D odometry
-    since the last one exceeds ``translation`` / ``rotation_deg`` or its depth overlap drops below ``min_overlap``."""
+    """``adaptive``: as many frames between keyframes (up to ``every``) as keep the last pair's motion within
+    ``translation`` / ``rotation_deg`` (shrinking past 1.5x of them; halved after a failed pair; a pair that fails,
+    does not converge or moves past 1.5x is refused for a closer frame: ``KeyframeSelector``), so 30 fps video keeps
+    every ``every``-th frame and far-apart frames are registered frame to frame; ``every_n``: every ``every``-th
+    frame; ``motion``: a new keyframe when the motion tracked by RGB-D odometry since the last one exceeds
+    ``translation`` / ``rotation_deg`` or its depth overlap drops below ``min_overlap``."""
     every: int = 5
     """``every_n``: frames between keyframes; ``adaptive``: the most frames between keyframes."""
     translation: float = 0.10
@@ -392,8 +386,7 @@ class TrackingConfig:
     min_frames: int = 10
     """A model of fewer frames tracks and grows, but its poses are not used yet."""
     every: int = 1
-    """Of the frames between two keyframes every ``every``-th is tracked and fused (the keyframe always is); the
-    others are interpolated."""
+    """Track and fuse every ``every``-th frame between keyframes (and every keyframe); the others are interpolated."""
     voxel_size: float = 0.01
     """The model TSDF's voxel size in metres ..."""
     trunc_voxel_multiplier: float = 8.0
