@@ -121,14 +121,15 @@ class KeyframeSelector:
         f, last = 0, -1
         while True:
             if f >= self.n:  # end on the last usable frame, so that no frame lies past the last keyframe
-                end = self._last_usable_index(last)
+                end = self._last_usable_frame(last)
                 if end is None:
                     return
-                f = end
-            ok, frame = self.usable(f)
-            if not ok:
-                f += 1
-                continue
+                f, frame = end
+            else:
+                ok, frame = self.usable(f)
+                if not ok:
+                    f += 1
+                    continue
             assert frame is not None
             if last < 0:
                 self._probe_motion(f, frame)
@@ -154,18 +155,19 @@ class KeyframeSelector:
 
     def _last_usable(self, last: int) -> Iterator[tuple[int, Frame]]:
         """The last usable frame after keyframe ``last``, if any, so that no frame lies past the last keyframe."""
-        end = self._last_usable_index(last)
+        end = self._last_usable_frame(last)
         if end is not None:
-            frame = self.frames(end)
-            assert frame is not None
-            yield end, frame
+            yield end
 
-    def _last_usable_index(self, last: int) -> int | None:
-        """The last usable frame after frame ``last`` (None: there is none); frames already known unusable are
-        not read again."""
+    def _last_usable_frame(self, last: int) -> tuple[int, Frame] | None:
+        """(index, frame) of the last usable frame after frame ``last`` (None: there is none); frames already known
+        unusable are not read again."""
         for f in range(self.n - 1, last, -1):
-            if self.status[f] != 0 and self.usable(f)[0]:
-                return f
+            if self.status[f] != 0:
+                ok, frame = self.usable(f)
+                if ok:
+                    assert frame is not None
+                    return f, frame
         return None
 
     def _by_motion(self) -> Iterator[tuple[int, Frame]]:
