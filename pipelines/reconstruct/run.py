@@ -70,7 +70,7 @@ VARIANTS: dict[str, list[str]] = {
     "no-loops": ["loops.enabled=false"],
     "no-train": ["train.steps=0"],
     "no-model-tracking": ["register.tracking.enabled=false"],
-    "model-tracking-always": ["register.tracking.min_sequence_seconds=0"],
+    "model-tracking-always": ["register.tracking.min_sequence_frames=0"],
     "odometry-chain": [
         "register.method=odometry-hybrid",
         "register.keyframes.every=1",

@@ -52,6 +52,7 @@ _REGISTER_MOVES = {
     | {
         f"model_{k}": k
         for k in (
+            "min_sequence_frames",
             "method",
             "depth_outlier",
             "min_frames",
@@ -87,10 +88,6 @@ REMOVED: dict[str, str] = {
     "loops.min_overlap": "loops pass the one geometric check, register.check",
     "loops.max_residual": "loops pass the one geometric check, register.check",
     "loops.overlap_stride": "loops pass the one geometric check, register.check",
-    **{
-        key: "replaced by register.tracking.min_sequence_seconds (the recording's duration, whatever its frame rate)"
-        for key in ("register.tracking.min_sequence_frames", "register.model_min_sequence_frames")
-    },
 }
 """Keys no longer read: old dotted key -> why. Ignored with a warning, for one release."""
 

@@ -374,9 +374,9 @@ class TrackingConfig:
     """
 
     enabled: bool = True
-    """Track against the model on recordings of at least ``min_sequence_seconds``."""
-    min_sequence_seconds: float = 10.0
-    """Model tracking runs on recordings spanning at least this many seconds (0: always), at any frame rate."""
+    """Track against the model on sequences of at least ``min_sequence_frames``."""
+    min_sequence_frames: int = 300
+    """Frame-to-model tracking runs on sequences of at least this many frames (0: always)."""
     method: RefineStage = "point-to-plane"
     """The refinement stages (as ``refine.method``) against the model's ray cast (its colour is too blurred for
     ``hybrid``)."""

@@ -265,7 +265,7 @@ def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_betwee
     """Each consecutive keyframe edge comes from the model and every frame between keyframes is tracked against
     it, within 2.5 cm of the truth (the first edges, against a model of a few frames, are the worst)."""
     seq = noisy_room.to_sequence()
-    config = RegisterConfig(tracking=TrackingConfig(min_sequence_seconds=0, min_frames=1))
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=1))
     result = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), config)
     odometry = [e for e in result.edges if e.kind == "odometry"]
     assert len(odometry) == len(result.keyframes) - 1 == result.counts["model_tracked"]
@@ -274,7 +274,7 @@ def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_betwee
     for f, anchor, T in zip(result.tracked_frames, result.tracked_anchor, result.tracked_relative, strict=True):
         metres, degrees = pose_error(T, invert_pose(poses[anchor]) @ poses[f])
         assert metres < 0.025 and degrees < 0.5, (f, metres, degrees)
-    # By default a recording this short (1 s < tracking.min_sequence_seconds) is registered frame to frame.
+    # By default a sequence this short (31 < tracking.min_sequence_frames) is registered frame to frame.
     untracked = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), RegisterConfig())
     assert untracked.counts["model_tracked"] == 0 and len(untracked.tracked_frames) == 0
     assert untracked.counts["skip"] > 0 == result.counts["skip"]  # model-tracked edges replace the skip edges
@@ -284,7 +284,7 @@ def test_tracking_every_second_frame_still_gives_model_edges(noisy_room: Synthet
     """``tracking.every=2``: of the frames between keyframes only those an even number of frames after their
     keyframe are tracked (and fused); every consecutive keyframe edge still comes from the model, near the truth."""
     seq = noisy_room.to_sequence()
-    config = RegisterConfig(tracking=TrackingConfig(min_sequence_seconds=0, min_frames=1, every=2), keyframes=EVERY_5)
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=1, every=2), keyframes=EVERY_5)
     result = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), config)
     odometry = [e for e in result.edges if e.kind == "odometry"]
     assert len(odometry) == len(result.keyframes) - 1 == result.counts["model_tracked"]
@@ -295,21 +295,11 @@ def test_tracking_every_second_frame_still_gives_model_edges(noisy_room: Synthet
         assert metres < 0.025 and degrees < 0.5, (e.i, e.j, metres, degrees)
 
 
-def test_model_tracking_follows_the_recordings_duration_not_its_frame_count(noisy_room: SyntheticSequence) -> None:
-    """The same 31 frames as 1 s of video are registered frame to frame; as a 20 s keyframe-only capture (the
-    timestamps 20x apart) they are tracked against the model (``tracking.min_sequence_seconds`` 10)."""
-    seq = noisy_room.to_sequence()
-    video = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), RegisterConfig())
-    assert video.counts["model_tracked"] == 0
-    sparse = register_sequence(seq.__getitem__, 20.0 * seq.timestamps, _Truth(), RegisterConfig())
-    assert sparse.counts["model_tracked"] > 0
-
-
 def test_a_young_model_tracks_but_its_poses_are_not_used(noisy_room: SyntheticSequence) -> None:
     """Until the model holds ``tracking.min_frames`` frames, edges stay frame to frame and the frames between are
     left to interpolation; from then on the model's poses are used."""
     seq = noisy_room.to_sequence()
-    config = RegisterConfig(tracking=TrackingConfig(min_sequence_seconds=0, min_frames=10), keyframes=EVERY_5)
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=10), keyframes=EVERY_5)
     result = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
     # The model holds keyframe 0 and frames 1-4 when keyframe 5 is tracked, frames 0-9 at keyframe 10.
     assert result.counts["model_tracked"] == len([k for k in result.keyframes if k >= 10])
@@ -320,7 +310,7 @@ def test_odometry_for_the_frames_between_keeps_the_models_poses(noisy_room: Synt
     """``intermediate=odometry`` tracks only the frames the model left: those before the model is used get
     frame-to-keyframe odometry, the model-tracked ones keep the model's pose."""
     seq = noisy_room.to_sequence()
-    config = RegisterConfig(tracking=TrackingConfig(min_sequence_seconds=0, min_frames=10), keyframes=EVERY_5)
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=10), keyframes=EVERY_5)
     model_only = register_sequence(seq.__getitem__, seq.timestamps, make_method("identity"), config)
     both = register_sequence(
         seq.__getitem__, seq.timestamps, make_method("identity"), replace(config, intermediate="odometry")

@@ -61,8 +61,7 @@ def register_sequence(
     n = len(timestamps)
     refined = RefinedRegistration(method, config, fallback)
     selector = KeyframeSelector(frames, n, config)
-    duration = float(timestamps[-1] - timestamps[0]) if n > 1 else 0.0
-    track_model = config.tracking.enabled and config.refine.enabled and duration >= config.tracking.min_sequence_seconds
+    track_model = config.tracking.enabled and config.refine.enabled and n >= config.tracking.min_sequence_frames
     builder = GraphBuilder(refined, config, frames, track_model)
     for f, frame in selector:
         if not builder.add(f, frame, selector.accepts):
