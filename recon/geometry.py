@@ -104,6 +104,23 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return v / s * angle
 
 
+def orthonormalize_poses(poses: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) poses with each rotation block replaced by the nearest rotation (SVD projection onto SO(3)).
+
+    Pose files that store matrices as text (7-Scenes, KITTI, Open3D logs) carry rotations a few 1e-4 off
+    orthonormal (7-Scenes: determinant 0.9997), and ``arccos((tr R - 1) / 2)`` of such a matrix composed with its
+    own inverse reads 1-1.4 degrees instead of 0: a floor under every rotation error measured against them.
+    """
+    out = np.array(poses, dtype=np.float64, copy=True)
+    flat = out.reshape(-1, 4, 4)
+    R = flat[:, :3, :3]
+    off = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) > 1e-10  # the others stay bit for bit
+    U, _, Vt = np.linalg.svd(R[off])
+    U[np.linalg.det(U @ Vt) < 0, :, -1] *= -1  # a reflection is not a rotation
+    flat[off, :3, :3] = U @ Vt
+    return out
+
+
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray | float:
     """Rotation angle in degrees, ``arccos((tr R - 1) / 2)``, of one (3, 3) or a stack (..., 3, 3)."""
     tr = np.trace(np.asarray(R), axis1=-2, axis2=-1)

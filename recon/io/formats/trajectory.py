@@ -27,7 +27,7 @@ from typing import IO
 import numpy as np
 
 from recon.errors import InputError
-from recon.geometry import matrix_to_quaternion, quaternion_to_matrix
+from recon.geometry import matrix_to_quaternion, orthonormalize_poses, quaternion_to_matrix
 from recon.io.formats.atomic import atomic_write_text
 from recon.io.formats.text import text_errors
 from recon.types import Edge, Trajectory
@@ -112,7 +112,7 @@ def read_kitti(source: Source, timestamps: np.ndarray | None = None) -> Trajecto
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     for k, (line, fields) in enumerate(rows):
         poses[k, :3, :] = np.reshape(_numbers(name, line, fields, 12, "the top 3x4 of a pose, row-major"), (3, 4))
-    return Trajectory(_timestamps_for(name, timestamps, len(poses)), poses)
+    return Trajectory(_timestamps_for(name, timestamps, len(poses)), orthonormalize_poses(poses))
 
 
 def write_kitti(target: Source, trajectory: Trajectory) -> None:
@@ -146,7 +146,9 @@ def read_log(source: Source, timestamps: np.ndarray | None = None) -> Trajectory
             poses[k, r] = _numbers(name, line, fields, 4, "one row of a 4x4 pose")
         if not np.allclose(poses[k, 3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
             raise InputError(name, f"line {line}: last row of the pose is {poses[k, 3].tolist()}, expected 0 0 0 1")
-    return Trajectory(frame_ids if timestamps is None else _timestamps_for(name, timestamps, len(poses)), poses)
+    return Trajectory(
+        frame_ids if timestamps is None else _timestamps_for(name, timestamps, len(poses)), orthonormalize_poses(poses)
+    )
 
 
 def write_log(target: Source, trajectory: Trajectory, frame_ids: np.ndarray | None = None) -> None:

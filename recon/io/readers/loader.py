@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from recon.errors import InputError
+from recon.geometry import orthonormalize_poses
 from recon.io.readers.images import read_color, read_depth
 from recon.types import Intrinsics, Sequence, Trajectory
 
@@ -110,7 +111,7 @@ def ground_truth_from_poses(timestamps: np.ndarray, poses: list[np.ndarray | Non
     index = np.array([i for i, pose in enumerate(poses) if pose is not None], dtype=np.int64)
     if len(index) == 0:
         return None, None
-    stack = np.stack([poses[i] for i in index]).astype(np.float64)
+    stack = orthonormalize_poses(np.stack([poses[i] for i in index]))
     return Trajectory(np.asarray(timestamps, dtype=np.float64)[index], stack), index
 
 

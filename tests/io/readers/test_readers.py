@@ -74,7 +74,17 @@ def test_sun3d_fragment_keeps_frame_numbers(shared_data: Path) -> None:
     assert seq.frame_ids.tolist() == list(range(935, 985))
     assert seq.timestamps == pytest.approx(np.arange(935, 985) / 30.0)
     pose = np.loadtxt(shared_data / "sun3d-studyroom" / "fragment-1-rgbd-frames" / "frame-000940.pose.txt")
-    assert np.allclose(seq.gt_pose(5), pose)
+    assert np.allclose(seq.gt_pose(5), pose, atol=1e-5)  # its rotations are stored 4e-6 off orthonormal
+
+
+def test_7scenes_rotations_are_read_orthonormal(shared_data: Path) -> None:
+    """Its pose files' rotations are 2-4e-4 off orthonormal, which reads as a degree of rotation error."""
+    seq = open_sequence(shared_data / "7scenes-redkitchen")
+    stored = np.loadtxt(shared_data / "7scenes-redkitchen" / "frame-000000.pose.txt")
+    assert np.abs(stored[:3, :3] @ stored[:3, :3].T - np.eye(3)).max() > 1e-4
+    R = seq.ground_truth.poses[:, :3, :3]
+    assert np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() < 1e-12
+    assert np.allclose(seq.gt_pose(0), stored, atol=1e-3)
 
 
 def test_icl_without_intrinsics_says_how_to_pass_them(shared_data: Path) -> None:
