@@ -244,9 +244,9 @@ class LoopConfig:
     (``register.check``)."""
 
     enabled: bool = True
-    min_frame_gap: int = 30
-    """Candidates join keyframes at least this many frames apart, so that neighbours along the trajectory, which
-    odometry already links, are not taken for loops."""
+    min_keyframe_gap: int = 6
+    """Candidates join keyframes at least this many keyframes apart (not frames: a keyframe-only recording gets loops
+    over as many edges as 30 fps video, 30 frames there), beyond the neighbours odometry and skip edges link."""
     appearance_top_k: int = 3
     """Appearance candidates per keyframe: its k most similar keyframes beyond the gap (0 = off)."""
     appearance_min_similarity: float = 0.85

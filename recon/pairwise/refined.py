@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -149,11 +150,31 @@ class RefinedRegistration(PairwiseMethodBase):
             return EdgeEstimate(
                 PairResult.failed(reason, seconds), overlap=best.overlap, residual=best.residual, **extra
             )
-        T = best.T
-        ov = best.agreement
-        assert ov is not None
+        return self._estimate(best, base.seconds, start, extra)
+
+    def estimate_from_guess(self, frame_a: Frame, frame_b: Frame, guess: np.ndarray) -> EdgeEstimate | None:
+        """The motion ``guess`` of ``T_a_b`` refined (within ``refine.guess_max_*``) and checked, without the base
+        method: an estimate where the refinement is accepted and passes the check, else None (the caller then runs
+        ``estimate_many``). For a camera whose motion is known to be smooth (frame-to-model tracking holding)."""
+        start = time.perf_counter()
+        if not self.config.refine.enabled:
+            return None
+        attempt = self._attempt(frame_a, frame_b, guess, True)
+        if not (attempt.passed and attempt.refined):
+            return None
+        attempt.method = "motion guess"
+        extra = {"base_confidence": 0.0, "refine_fitness": attempt.fitness, "refine_reason": attempt.refine_reason}
+        return self._estimate(attempt, 0.0, start, extra)
+
+    def _estimate(self, best: _Attempt, base_seconds: float, start: float, extra: dict[str, Any]) -> EdgeEstimate:
+        """The estimate of a passing attempt: its pose with ``edge_information`` of the points that agree under it
+        (failed where that information is degenerate)."""
+        cfg = self.config
+        T, ov = best.T, best.agreement
+        assert T is not None and ov is not None
         sigma = cfg.noise.translation if best.refined else cfg.noise.translation_unrefined
         info = edge_information(ov.points_i, ov.points_j, T, sigma)
+        seconds = base_seconds + time.perf_counter() - start
         if not positive_definite(info, tol=1e-9):
             return EdgeEstimate(
                 PairResult.failed("degenerate geometry (information not positive definite)", seconds),
@@ -163,11 +184,7 @@ class RefinedRegistration(PairwiseMethodBase):
             )
         confidence = best.fitness if best.refined else best.confidence
         result = PairResult(
-            T_a_b=T,
-            success=True,
-            confidence=float(np.clip(confidence, 0.0, 1.0)),
-            information=info,
-            seconds=base.seconds + time.perf_counter() - start,
+            T_a_b=T, success=True, confidence=float(np.clip(confidence, 0.0, 1.0)), information=info, seconds=seconds
         )
         return EdgeEstimate(result, best.refined, best.from_guess, ov.overlap, ov.residual, **extra, method=best.method)
 

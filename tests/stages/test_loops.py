@@ -27,6 +27,8 @@ from recon.types import Frame, PairResult, Sequence
 DEG_PER_FRAME = 2.7
 N_FRAMES = 160
 REVISITED = range(0, 27)  # frames i whose revisit i + 133 is in the sequence
+GAP = 30
+"""Frames (every one a keyframe here) between a loop's keyframes: the orbit's neighbours within 0.5 m are closer."""
 
 
 @pytest.fixture(scope="module")
@@ -78,9 +80,9 @@ class FixedPose:
 
 
 def test_loop_config_is_a_config_section() -> None:
-    config = load_config(overrides=["loops.min_frame_gap=50"])
+    config = load_config(overrides=["loops.min_keyframe_gap=50"])
     assert isinstance(config.loops, LoopConfig)
-    assert config.loops.min_frame_gap == 50 and LoopConfig().enabled
+    assert config.loops.min_keyframe_gap == 50 and LoopConfig().enabled
     with pytest.raises(ConfigError, match="proximity_rank"):
         load_config(overrides=["loops.proximity_rank=nearest"])
 
@@ -119,16 +121,16 @@ def test_revisits_are_most_similar_in_appearance(descriptors: np.ndarray) -> Non
 
 
 def test_candidates_by_proximity_in_ground_truth(loop: SyntheticSequence) -> None:
-    config = LoopConfig(max_candidates=0)
+    config = LoopConfig(max_candidates=0, min_keyframe_gap=GAP)
     pairs = find_candidates(None, loop.poses, None, config)
-    assert pairs and all(i < j and j - i >= config.min_frame_gap for i, j in pairs)
+    assert pairs and all(i < j and j - i >= GAP for i, j in pairs)
     assert all(phase_gap_deg(i, j) <= 30.0 for i, j in pairs)  # 0.5 m along the 1.35 x 1.05 m ellipse
     assert covered(pairs) == set(REVISITED)
     assert len(set(pairs)) == len(pairs)
 
 
 def test_candidates_by_appearance(descriptors: np.ndarray) -> None:
-    pairs = find_candidates(descriptors, None, None, LoopConfig(max_candidates=0))
+    pairs = find_candidates(descriptors, None, None, LoopConfig(max_candidates=0, min_keyframe_gap=GAP))
     assert pairs and all(phase_gap_deg(i, j) <= 10.0 for i, j in pairs)
     assert covered(pairs) == set(REVISITED)
 
@@ -137,7 +139,7 @@ def test_appearance_finds_loops_that_drift_hides(loop: SyntheticSequence, descri
     """With an estimate drifting upwards (0.9 m over the sequence) proximity finds no revisit; appearance does."""
     drift = np.stack([make_pose(np.eye(3), [0.0, 0.0, 0.9 * k / N_FRAMES]) for k in range(N_FRAMES)])
     drifted = drift @ loop.poses
-    config = LoopConfig(max_candidates=40)
+    config = LoopConfig(max_candidates=40, min_keyframe_gap=GAP)
     assert covered(find_candidates(None, drifted, None, config)) == set()
     scored = score_candidates(descriptors, drifted, None, config)
     assert len(scored) <= 40
@@ -146,14 +148,16 @@ def test_appearance_finds_loops_that_drift_hides(loop: SyntheticSequence, descri
 
 
 def test_candidate_rules_gap_dedup_cap_and_ids() -> None:
-    """Toy descriptors: keyframes 0 and 5 look alike, so do 1 and 6; ids are frame indices 0, 10, 20, ..."""
+    """Toy descriptors: keyframes 0 and 5 look alike, so do 1 and 6; ids are frame indices 0, 10, 20, ... The gap
+    counts keyframes, so a keyframe per frame gives the same pairs."""
     rng = np.random.default_rng(0)
     desc = rng.normal(size=(8, 16))
     desc[5], desc[6] = desc[0] + 0.01, desc[1] + 0.01
     ids = 10 * np.arange(8)
-    config = LoopConfig(min_frame_gap=30, appearance_top_k=2, appearance_min_similarity=0.9)
+    config = LoopConfig(min_keyframe_gap=3, appearance_top_k=2, appearance_min_similarity=0.9)
     assert sorted(find_candidates(desc, None, ids, config)) == [(0, 50), (10, 60)]
-    assert find_candidates(desc, None, ids, replace(config, min_frame_gap=60)) == []
+    assert sorted(find_candidates(desc, None, ids // 10, config)) == [(0, 5), (1, 6)]
+    assert find_candidates(desc, None, ids, replace(config, min_keyframe_gap=6)) == []
     assert len(find_candidates(desc, None, ids, replace(config, max_candidates=1))) == 1
     # Proximity: keyframes 0 and 7 at the same place and heading; 3 at the same place looking backwards.
     poses = np.stack([make_pose(np.eye(3), [k, 0.0, 0.0]) for k in range(8)])
@@ -182,7 +186,7 @@ def test_proximity_rank_prefers_long_excursions_under_drift() -> None:
     ids = np.array([0, 50, 80, 100])
     centres = [[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.2, 0.0, 0.0], [0.3, 0.0, 0.0]]
     poses = np.stack([make_pose(np.eye(3), c) for c in centres])
-    config = LoopConfig(appearance_top_k=0, min_frame_gap=30, proximity_radius=0.5)
+    config = LoopConfig(appearance_top_k=0, min_keyframe_gap=1, proximity_radius=0.5)
     assert find_candidates(None, poses, ids, replace(config, proximity_rank="distance")) == [(50, 80), (0, 100)]
     assert find_candidates(None, poses, ids, replace(config, proximity_rank="drift")) == [(0, 100), (50, 80)]
 

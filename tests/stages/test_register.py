@@ -247,8 +247,12 @@ class _Truth(PairwiseMethodBase):
 
     name = "truth"
 
+    def __init__(self) -> None:
+        self.calls = 0
+
     def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
         assert frame_a.T_world_cam is not None and frame_b.T_world_cam is not None
+        self.calls += 1
         T = invert_pose(frame_a.T_world_cam) @ frame_b.T_world_cam
         return PairResult(T, True, confidence=0.9, information=np.eye(6))
 
@@ -278,6 +282,35 @@ def test_model_tracking_refines_every_keyframe_edge_and_tracks_the_frames_betwee
     untracked = register_sequence(seq.__getitem__, seq.timestamps, _Truth(), RegisterConfig())
     assert untracked.counts["model_tracked"] == 0 and len(untracked.tracked_frames) == 0
     assert untracked.counts["skip"] > 0 == result.counts["skip"]  # model-tracked edges replace the skip edges
+
+
+def test_while_the_model_holds_keyframe_pairs_start_from_the_motion_guess(noisy_room: SyntheticSequence) -> None:
+    """Once a keyframe edge came from the model, the next pair is the constant-velocity guess refined: the base
+    method is asked only for the pairs before that (the first two), and the edges still come from the model."""
+    seq = noisy_room.to_sequence()
+    config = RegisterConfig(tracking=TrackingConfig(min_sequence_frames=0, min_frames=1), keyframes=EVERY_5)
+    base = _Truth()
+    result = register_sequence(seq.__getitem__, seq.timestamps, base, config)
+    odometry = [e for e in result.edges if e.kind == "odometry"]
+    assert len(odometry) == len(result.keyframes) - 1 == result.counts["model_tracked"] == 6
+    assert base.calls == 1  # keyframe 5; from keyframe 10 on the model held
+    assert [e.method for e in odometry] == ["truth"] + ["motion guess"] * 5
+    poses = noisy_room.poses
+    for e in odometry:
+        metres, degrees = pose_error(e.T_i_j, invert_pose(poses[e.i]) @ poses[e.j])
+        assert metres < 0.025 and degrees < 0.5, (e.i, e.j, metres, degrees)
+
+
+def test_a_motion_guess_is_refined_and_checked_or_refused(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """``estimate_from_guess``: a guess 2 cm off is refined to the truth; one 60 cm off is refused (None), so the
+    caller registers the pair with the base method instead."""
+    frame_a, frame_b, truth = pair
+    refined = RefinedRegistration(_Truth(), RegisterConfig())
+    near = refined.estimate_from_guess(frame_a, frame_b, perturbed(truth, 0.02, 1.0))
+    assert near is not None and near.success and near.refined and near.method == "motion guess"
+    metres, degrees = pose_error(near.result.T_a_b, truth)
+    assert metres < 0.005 and degrees < 0.2
+    assert refined.estimate_from_guess(frame_a, frame_b, perturbed(truth, 0.6, 1.0)) is None
 
 
 def test_tracking_every_second_frame_still_gives_model_edges(noisy_room: SyntheticSequence) -> None:

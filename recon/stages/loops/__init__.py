@@ -65,7 +65,7 @@ def detect_loops(
         ranked = score_candidates(
             register.descriptors[pos], register.initial_poses[pos], register.keyframes[pos], uncapped
         )
-        candidates += suppress_neighbours(ranked, max(config.min_frame_gap // 2, 1))
+        candidates += suppress_neighbours(ranked, max(config.min_keyframe_gap // 2, 1), register.keyframes[pos])
     budget = candidate_budget(len(register.keyframes), config)
     if budget > 0:
         candidates = candidates[:budget]
@@ -75,14 +75,24 @@ def detect_loops(
     return LoopsResult(edges, len(candidates), time.perf_counter() - start)
 
 
-def suppress_neighbours(candidates: list[LoopCandidate], radius: int) -> list[LoopCandidate]:
-    """Drop each candidate (i, j) that lies within ``radius`` frames (in both i and j) of a better-ranked one.
+def suppress_neighbours(
+    candidates: list[LoopCandidate], radius: int, keyframes: np.ndarray | None = None
+) -> list[LoopCandidate]:
+    """Drop each candidate (i, j) that lies within ``radius`` keyframes (in both i and j) of a better-ranked one.
 
     Neighbouring keyframe pairs close the same loop: verifying all of them costs a registration each and
-    adds little. candidates: best first. Returns the survivors in their order.
+    adds little. candidates: best first. keyframes: the increasing frame indices of the keyframes that i and j
+    are among (None: i and j count keyframes themselves). Returns the survivors in their order.
     """
-    kept: list[LoopCandidate] = []
+
+    def order(frame: int) -> int:
+        return frame if keyframes is None else int(np.searchsorted(keyframes, frame))
+
+    kept: list[tuple[int, int]] = []
+    out: list[LoopCandidate] = []
     for c in candidates:
-        if all(abs(c.i - k.i) >= radius or abs(c.j - k.j) >= radius for k in kept):
-            kept.append(c)
-    return kept
+        i, j = order(c.i), order(c.j)
+        if all(abs(i - a) >= radius or abs(j - b) >= radius for a, b in kept):
+            kept.append((i, j))
+            out.append(c)
+    return out

@@ -1,7 +1,8 @@
 """Loop-closure candidates between keyframes: by appearance and by proximity in the current pose estimate.
 
 - appearance: cosine similarity of one global descriptor per keyframe (``recon.descriptors``), its top-k beyond a
-  minimum frame gap. Any (N, D) descriptor array works (e.g. pooled learned features).
+  minimum gap in keyframes (``loops.min_keyframe_gap``). Any (N, D) descriptor array works (e.g. pooled learned
+  features).
 - proximity in the current pose estimate: camera centres within a radius and optical axes within an angle, beyond
   the same gap, ranked by distance or by distance over the square root of the frame gap (``loops.proximity_rank``).
 
@@ -51,7 +52,7 @@ def find_candidates(
     descriptors: (N, D) one global descriptor per keyframe (any kind; rows are L2-normalised here) or
     None to skip appearance. poses: (N, 4, 4) current ``T_world_cam`` estimate per keyframe
     (camera-to-world, metres) or None to skip proximity. keyframe_ids: (N,) frame index of each keyframe
-    (None: 0 .. N-1). Pairs closer than ``config.min_frame_gap`` in frame index are never proposed.
+    (None: 0 .. N-1). Pairs fewer than ``config.min_keyframe_gap`` keyframes apart are never proposed.
     Deduplicated and capped at ``candidate_budget``; see ``score_candidates`` for the details.
     """
     return [(c.i, c.j) for c in score_candidates(descriptors, poses, keyframe_ids, config)]
@@ -119,7 +120,7 @@ def _appearance_pairs(desc: np.ndarray, ids: np.ndarray, config: LoopConfig) -> 
     for start in range(0, n, chunk):
         rows = np.arange(start, min(start + chunk, n))
         sim = desc[rows] @ desc.T  # (R, N)
-        sim[np.abs(ids[rows, None] - ids[None, :]) < max(config.min_frame_gap, 1)] = -np.inf
+        sim[np.abs(rows[:, None] - np.arange(n)[None, :]) < max(config.min_keyframe_gap, 1)] = -np.inf
         top = np.argpartition(-sim, k - 1, axis=1)[:, :k] if k < n else np.argsort(-sim, axis=1)
         for r, cols in zip(rows, top, strict=True):
             for c in cols:
@@ -144,9 +145,7 @@ def _proximity_pairs(poses: np.ndarray, ids: np.ndarray, config: LoopConfig) -> 
         return []
     a, b = pairs[:, 0], pairs[:, 1]
     cos = np.einsum("ij,ij->i", axes[a], axes[b])
-    keep = (np.abs(ids[a] - ids[b]) >= config.min_frame_gap) & (
-        cos >= np.cos(np.radians(config.proximity_max_angle_deg))
-    )
+    keep = (np.abs(a - b) >= config.min_keyframe_gap) & (cos >= np.cos(np.radians(config.proximity_max_angle_deg)))
     a, b = a[keep], b[keep]
     dist = np.linalg.norm(centres[a] - centres[b], axis=1)
     rank = dist if config.proximity_rank == "distance" else dist / np.sqrt(np.abs(ids[a] - ids[b]).astype(float))

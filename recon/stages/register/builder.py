@@ -57,6 +57,8 @@ class GraphBuilder:
         self.last_linked = 0
         self.last_pair: tuple[int, np.ndarray | None] | None = None
         """(frame gap, T_{k-1}_k or None where it failed) of the last keyframe pair registered (None: none yet)."""
+        self.model_holds = False
+        """Whether the last keyframe edge took its pose from frame-to-model tracking."""
 
     def add(self, f: int, frame: Frame, accepts: KeyframeJudge | None = None) -> bool:
         """Register keyframe ``f`` to the last one(s) and chain it; False (nothing recorded) where ``accepts``
@@ -73,13 +75,14 @@ class GraphBuilder:
         if self.tracker is None and with_skip:  # both pairs in one batch of the base method
             consecutive, skip = self.method.estimate_many([(prev, frame), (first, frame)], [guess, None])
         else:
-            consecutive = self.method.estimate_many([(prev, frame)], [guess])[0]
+            consecutive = self._consecutive(prev, frame, guess)
         measured = consecutive.result.T_a_b if consecutive.success else None
         converged = consecutive.refined or not self.config.refine.enabled
         if accepts is not None and not accepts(f, f - prev.index, measured, converged):
             return False
         if self.tracker is not None:
             consecutive, modelled = self._track_model(prev, frame, consecutive)
+            self.model_holds = modelled
             if with_skip and not modelled:
                 # Beside a model-tracked edge a frame-to-frame skip edge is a weaker measurement of the same
                 # motion that pulls against it (RedKitchen with model tracking: 3.29 cm with skip edges, 2.91
@@ -117,6 +120,17 @@ class GraphBuilder:
             self.last_linked = f
         self._append(f, frame, segment, pose)
         return True
+
+    def _consecutive(self, prev: Frame, frame: Frame, guess: np.ndarray) -> EdgeEstimate:
+        """The pair (last keyframe, ``frame``). While frame-to-model tracking holds, the motion guess refined: the
+        camera moves smoothly there, the pose only starts the tracking (whose pose replaces it) and a guess-refined
+        pair costs a fifth of the base method's; the base method (with its cascade) otherwise and where that fails.
+        """
+        if self.model_holds:
+            estimate = self.method.estimate_from_guess(prev, frame, guess)
+            if estimate is not None:
+                return estimate
+        return self.method.estimate_many([(prev, frame)], [guess])[0]
 
     def _track_model(self, prev: Frame, frame: Frame, estimate: EdgeEstimate) -> tuple[EdgeEstimate, bool]:
         """Track the frames after keyframe ``prev`` up to keyframe ``frame`` against the model.
@@ -165,7 +179,7 @@ class GraphBuilder:
         return replace(estimate, result=result, overlap=overlap.overlap, residual=overlap.residual), True
 
     def _start_segment(self, f: int, frame: Frame, segment: int) -> None:
-        self.last_motion, self.last_linked = None, f
+        self.last_motion, self.last_linked, self.model_holds = None, f, False
         if self.tracker is not None:
             self.tracker.restart(frame)
         self._append(f, frame, segment, np.eye(4))
