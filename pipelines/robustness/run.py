@@ -78,13 +78,16 @@ REAL: dict[str, str] = {
 SYNTHETIC: dict[str, SyntheticConfig] = {
     "synthetic": SYNTHETIC_CONFIG,
     "synthetic-moving": replace(SYNTHETIC_CONFIG, moving_objects=2),
+    "synthetic-crowd": replace(SYNTHETIC_CONFIG, moving_objects=6),
     "synthetic-fast-rotation": replace(SYNTHETIC_CONFIG, pan_deg_per_frame=3.0),
 }
 """Synthetic dataset name -> its render (into OUT/data/<name>); full rate only. ``synthetic-moving``: a person and
-a box walk across the view; ``synthetic-fast-rotation``: the view pans 3 deg per frame more (3.8-4.5 deg between
-frames in all, against 0.7-1.5)."""
+a box walk across the view (4% of the pixels where they are in view, 10% at most); ``synthetic-crowd``: three
+people and three boxes, one after another, always one or more in view (13% of the pixels, 18% at most);
+``synthetic-fast-rotation``: the view pans 3 deg per frame more (3.8-4.5 deg between frames in all, against
+0.7-1.5)."""
 
-BASELINE = {"synthetic-moving": "synthetic", "synthetic-fast-rotation": "synthetic"}
+BASELINE = {"synthetic-moving": "synthetic", "synthetic-crowd": "synthetic", "synthetic-fast-rotation": "synthetic"}
 """Dataset -> the dataset whose full-rate ATE its ratio is taken to (default: itself)."""
 
 DATASETS = [*REAL, *SYNTHETIC]
