@@ -6,8 +6,10 @@ metres). The mesh comes back in the world frame, metres.
 The volume itself (and the Open3D conventions it handles) is ``recon.tsdf.TsdfVolume``.
 
 Pixels that the frames ``fuse.moving_neighbours`` (distances) before and after see through (``recon.dynamic``:
-people or objects that moved) are left out, so that they leave no ghosts. After extraction, connected pieces of the
-mesh with too few triangles (floating specks from depth noise or from outliers seen in a few frames) are removed
+people or objects that moved) are left out, so that they leave no ghosts; after extraction, mesh vertices that a third
+of up to ``_GHOST_VIEWS`` views spread over the segment see through (``recon.dynamic.ghost_vertices``: what the mask
+missed, and the TSDF's bulges behind silhouettes) are removed with their triangles. Connected pieces of the mesh with
+too few triangles (floating specks from depth noise or from outliers seen in a few frames) are removed
 (``remove_small_fragments``).
 """
 
@@ -24,7 +26,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from recon.config import FuseConfig
-from recon.dynamic import moving_pixels
+from recon.dynamic import DepthView, depth_view, ghost_vertices, moving_pixels
 from recon.errors import ReconError
 from recon.framecache import FrameCache, valid_depth_pixels
 from recon.odometry import subsample_frame
@@ -37,6 +39,9 @@ logger = logging.getLogger(__name__)
 
 ProgressCallback = Callable[[int, int], None]
 """Called as ``progress(frames_integrated, frames_to_integrate)`` after each integrated frame."""
+
+_GHOST_VIEWS = 60
+"""Fused frames (evenly spread) whose depth tests the mesh for ghosts: about 1 s for the kitchen's 600k vertices."""
 
 FrameInput = tuple[np.ndarray, np.ndarray] | Frame
 """(color (H, W, 3) uint8 RGB, depth (H, W) float32 metres, 0 invalid), or a ``recon.types.Frame``."""
@@ -71,6 +76,8 @@ def fuse_main_segment(
     )
     valid = moving = 0
     window = _FrameWindow(frames, frame_indices, max(config.moving_neighbours, default=0))
+    view_at = set(np.linspace(0, len(chosen) - 1, min(_GHOST_VIEWS, len(chosen))).round().astype(int) * step)
+    views: list[DepthView] = []
 
     def decoded() -> Iterator[FrameInput]:
         nonlocal valid, moving
@@ -80,6 +87,8 @@ def fuse_main_segment(
             if valid_depth_pixels(frame) == 0:
                 stats["no_depth"] += 1
             elif frame is not None and config.moving_neighbours:
+                if k in view_at:
+                    views.append(depth_view(frame, poses[k]))
                 others = [
                     (other, poses[p])
                     for p in (k + sign * d for d in config.moving_neighbours for sign in (-1, 1))
@@ -98,8 +107,13 @@ def fuse_main_segment(
             "fusion produced an empty mesh: check the depth units and fuse.depth_min / fuse.depth_max "
             f"({config.depth_min}-{config.depth_max} m), and that at least fuse.weight_threshold frames see the scene"
         )
+    ghosts = ghost_vertices(mesh.vertices, views, config.moving_tolerance) if len(views) >= 3 else None
+    if ghosts is not None and ghosts.any():
+        mesh = _keep_triangles(mesh, ~ghosts[mesh.triangles].any(axis=1))
+        mesh = remove_small_fragments(mesh, config.min_fragment_triangles, config.min_fragment_fraction)
     mesh = mesh.canonical()
     stats.update(vertices=len(mesh.vertices), triangles=len(mesh.triangles), moving_share=moving / max(valid, 1))
+    stats["ghost_vertices"] = int(ghosts.sum()) if ghosts is not None else 0
     stats["unreadable"] = {str(f): reason for f, reason in sorted(frames.unreadable.items())}  # fused blank
     return mesh, stats
 

@@ -12,6 +12,7 @@ from recon.config import FuseConfig
 from recon.evaluate import mesh_accuracy_completeness
 from recon.framecache import FrameCache
 from recon.geometry import backproject, invert_pose, project, transform_points
+from recon.stages import fuse
 from recon.stages.fuse import fuse_frames, fuse_main_segment, remove_small_fragments
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, Mesh
@@ -272,3 +273,26 @@ def test_the_main_segment_is_fused_with_each_frame_decoded_once(sequence: Synthe
     mesh, stats = fuse_main_segment(frames, np.arange(n), sequence.poses, sequence.intrinsics, CONFIG)
     assert frames.decodes == n and stats["frames"] == n and len(mesh.triangles) > 1000
     assert stats["moving_share"] < 0.02  # a static room: almost nothing is seen through
+    # ... and what its mesh loses as seen through is 1% of it: the TSDF's bulges behind silhouettes, off the surface.
+    assert stats["ghost_vertices"] < 0.02 * stats["vertices"]
+
+
+def test_ghosts_the_pixel_mask_misses_are_cut_from_the_mesh(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the pixel mask reaching only 2 frames (so that it misses most of the moving objects), the mesh's vertices
+    that a third of the views see through go, and precision against the static room rises over the mask alone."""
+    moving = render_sequence(SyntheticConfig(n_frames=60, width=160, height=120, moving_objects=2, seed=2))
+    n, surface = len(moving.poses), moving.observed_points()
+    weak = dataclasses.replace(CONFIG, moving_neighbours=[2])
+
+    def fused() -> tuple[Mesh, dict]:
+        return fuse_main_segment(
+            FrameCache(moving.to_sequence(), 8), np.arange(n), moving.poses, moving.intrinsics, weak
+        )
+
+    mesh, stats = fused()
+    monkeypatch.setattr(fuse, "ghost_vertices", lambda vertices, *args: np.zeros(len(vertices), dtype=bool))
+    masked_only, _ = fused()
+    precision = mesh_accuracy_completeness(mesh.vertices, surface)["precision"]
+    before = mesh_accuracy_completeness(masked_only.vertices, surface)["precision"]
+    assert stats["ghost_vertices"] > 100
+    assert precision > before + 0.02, (precision, before)
