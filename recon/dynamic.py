@@ -11,7 +11,7 @@ needs it to lie ``tolerance`` metres (or ``tolerance_rel`` of the distance) beyo
 pixel makes it moving.
 
 What the mask misses (a mover that no neighbour frame happens to see through, in a crowd) leaves a ghost in the mesh,
-which the same test finds afterwards on the mesh's vertices (``ghost_vertices``): a ghost lies where most views of
+which the same test finds afterwards on the mesh's vertices (``ghost_vertices``): a ghost lies where many views of
 the whole recording see through it, a static surface where almost none do.
 """
 
@@ -106,7 +106,7 @@ def ghost_vertices(
     min_share: float = 1 / 3,
     min_views: int = 3,
 ) -> np.ndarray:
-    """(V,) bool: the ``vertices`` (world frame, metres) that most of the ``views`` that can tell see through.
+    """(V,) bool: the ``vertices`` (world frame, metres) that a good share of the ``views`` that can tell see through.
 
     A view can tell where the vertex lands inside it on valid depth that is not nearer than the vertex (by the
     tolerance: nearer is an occluder, which says nothing); it sees through where that depth lies more than

@@ -41,7 +41,7 @@ ProgressCallback = Callable[[int, int], None]
 """Called as ``progress(frames_integrated, frames_to_integrate)`` after each integrated frame."""
 
 _GHOST_VIEWS = 60
-"""Fused frames (evenly spread) whose depth tests the mesh for ghosts: about 1 s for the kitchen's 600k vertices."""
+"""Fused frames (evenly spread) whose depth tests the mesh for ghosts: about 2 s for the kitchen's 390k vertices."""
 
 FrameInput = tuple[np.ndarray, np.ndarray] | Frame
 """(color (H, W, 3) uint8 RGB, depth (H, W) float32 metres, 0 invalid), or a ``recon.types.Frame``."""
