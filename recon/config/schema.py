@@ -216,7 +216,7 @@ class FuseConfig:
     """Truncation band in voxels (8 x 1 cm = 8 cm)."""
     moving_neighbours: list[int] = field(default_factory=lambda: [5, 10, 20, 40])
     """Pixels that the frames this many before and after see through are moving things, not fused (``recon.dynamic``;
-    empty = off): near frames find fast movers, far ones the slow, who still cover their place 10 frames on."""
+    empty = off, the mesh's ghost cut too): near frames find fast movers, far ones the slow (still there 10 on)."""
     moving_tolerance: float = 0.1
     """... seen through: the other frame's depth lies this many metres (or 5% of the distance) beyond the pixel."""
     depth_min: float = 0.1

@@ -74,7 +74,7 @@ def score_candidates(
     n = _count(descriptors, poses, keyframe_ids)
     ids = np.arange(n, dtype=np.int64) if keyframe_ids is None else np.asarray(keyframe_ids, dtype=np.int64)
     desc = normalize_descriptors(descriptors) if descriptors is not None else None
-    appearance = _appearance_pairs(desc, ids, config) if desc is not None else []
+    appearance = _appearance_pairs(desc, config) if desc is not None else []
     proximity = _proximity_pairs(np.asarray(poses, dtype=np.float64), ids, config) if poses is not None else []
     ranked = _merge_alternately(appearance, proximity, candidate_budget(n, config))
     out = [_describe(a, b, source, desc, poses, ids) for a, b, source in ranked]
@@ -106,7 +106,7 @@ def _count(descriptors: np.ndarray | None, poses: np.ndarray | None, keyframe_id
     return next(iter(sizes.values()), 0)
 
 
-def _appearance_pairs(desc: np.ndarray, ids: np.ndarray, config: LoopConfig) -> list[tuple[int, int, float]]:
+def _appearance_pairs(desc: np.ndarray, config: LoopConfig) -> list[tuple[int, int, float]]:
     """(a, b, similarity) with a < b positions into the keyframe arrays, best first.
 
     desc: (N, D) L2-normalised rows. Each row's top ``appearance_top_k`` similarities beyond the gap
@@ -120,7 +120,7 @@ def _appearance_pairs(desc: np.ndarray, ids: np.ndarray, config: LoopConfig) -> 
     for start in range(0, n, chunk):
         rows = np.arange(start, min(start + chunk, n))
         sim = desc[rows] @ desc.T  # (R, N)
-        sim[np.abs(rows[:, None] - np.arange(n)[None, :]) < max(config.min_keyframe_gap, 1)] = -np.inf
+        sim[np.abs(rows[:, None] - np.arange(n)) < max(config.min_keyframe_gap, 1)] = -np.inf
         top = np.argpartition(-sim, k - 1, axis=1)[:, :k] if k < n else np.argsort(-sim, axis=1)
         for r, cols in zip(rows, top, strict=True):
             for c in cols:
