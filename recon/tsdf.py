@@ -30,6 +30,8 @@ from recon.types import Intrinsics, Mesh
 
 __all__ = ["TsdfVolume"]
 
+_TILE = 8
+"""Open3D's ray cast works on tiles of this many pixels a side (``TsdfVolume._cast``)."""
 _RECASTS = 2
 """``TsdfVolume.ray_cast``: at most this many repeats of a cast that came out with holes."""
 
@@ -136,13 +138,19 @@ class TsdfVolume:
     def _cast(
         self, blocks: o3c.Tensor, K: o3c.Tensor, extrinsic: o3c.Tensor, w: int, h: int, weight_threshold: float
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(depth (h, w) float32 metres, 0 where no surface, colour (h, w, 3) uint8) of Open3D's ray cast."""
+        """(depth (h, w) float32 metres, 0 where no surface, colour (h, w, 3) uint8) of Open3D's ray cast.
+
+        Open3D estimates each ray's range on tiles of 8 x 8 pixels and never returns from a cast whose width or
+        height is not a multiple of 8 (open3d 0.20: 240 x 180 hangs on its first cast), so the image is cast
+        padded to whole tiles and cropped: the padding only adds rays beyond the image's edges.
+        """
+        w_cast, h_cast = -(-w // _TILE) * _TILE, -(-h // _TILE) * _TILE
         result = self.grid.ray_cast(
             block_coords=blocks,
             intrinsic=K,
             extrinsic=extrinsic,
-            width=w,
-            height=h,
+            width=w_cast,
+            height=h_cast,
             render_attributes=["depth", "color"] if self.color else ["depth"],
             depth_scale=1.0,
             depth_min=self.depth_min,
@@ -150,11 +158,12 @@ class TsdfVolume:
             weight_threshold=float(weight_threshold),
             trunc_voxel_multiplier=self.trunc,
         )
-        depth = result["depth"].cpu().numpy().reshape(h, w).astype(np.float32)
+        depth = result["depth"].cpu().numpy().reshape(h_cast, w_cast)[:h, :w].astype(np.float32)
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, np.float32(0.0))
         if not self.color:
             return depth, np.zeros((h, w, 3), np.uint8)
-        color = np.clip(result["color"].cpu().numpy().reshape(h, w, 3) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        color = result["color"].cpu().numpy().reshape(h_cast, w_cast, 3)[:h, :w]
+        color = np.clip(color * 255.0 + 0.5, 0, 255).astype(np.uint8)
         return depth, color
 
     def extract_mesh(self, weight_threshold: float) -> Mesh:

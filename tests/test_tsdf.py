@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import pytest
 
@@ -27,7 +31,7 @@ def volume(sequence: SyntheticSequence) -> TsdfVolume:
     return volume
 
 
-@pytest.mark.parametrize(("width", "color_error"), [(320, 1.5), (160, 6.0)])
+@pytest.mark.parametrize(("width", "color_error"), [(320, 1.5), (160, 6.0), (236, 4.0)])
 def test_ray_cast_reproduces_a_held_out_view(
     sequence: SyntheticSequence, volume: TsdfVolume, width: int, color_error: float
 ) -> None:
@@ -70,3 +74,26 @@ def test_a_volume_without_colour_casts_the_same_depth(sequence: SyntheticSequenc
     mesh, coloured_mesh = geometry.extract_mesh(1.0).canonical(), volume.extract_mesh(1.0).canonical()
     np.testing.assert_array_equal(mesh.vertices, coloured_mesh.vertices)
     assert not mesh.colors.any() and coloured_mesh.colors.any()
+
+
+def test_a_view_not_in_whole_tiles_of_8_pixels_is_cast() -> None:
+    """Open3D's own cast never returns for some such sizes (240 x 180): the cast runs in a child process
+    so that a regression fails here instead of hanging the suite."""
+    script = textwrap.dedent(
+        """
+        import numpy as np
+        from recon.synthetic import SyntheticConfig, render_sequence
+        from recon.tsdf import TsdfVolume
+        fused = render_sequence(SyntheticConfig(n_frames=12, width=320, height=240, deg_per_frame=2.0))
+        view = render_sequence(SyntheticConfig(n_frames=12, width=240, height=180, deg_per_frame=2.0))
+        volume = TsdfVolume(0.01, 4.0, 0.1, 5.0, block_count=4000, color=False)
+        for k in range(11):
+            volume.integrate(fused.colors[k], fused.depths[k], fused.poses[k], fused.intrinsics)
+        for _ in range(3):
+            _, depth = volume.ray_cast(fused.poses[11], view.intrinsics, view.depths[11], 1.0)
+        print("cast", *depth.shape, np.count_nonzero(depth) / np.count_nonzero(view.depths[11]))
+        """
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True)
+    _, h, w, seen = next(line for line in done.stdout.splitlines() if line.startswith("cast ")).split()
+    assert (int(h), int(w)) == (180, 240) and float(seen) > 0.9

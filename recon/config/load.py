@@ -214,6 +214,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "register.refine.icp.distance", icp.distance > 0, "> 0"
     yield "register.check.stride", reg.check.stride >= 1, ">= 1"
     yield "register.tracking.every", reg.tracking.every >= 1, ">= 1"
+    yield "register.tracking.width", reg.tracking.width >= 16, ">= 16"
     noise = reg.noise
     for name in ("translation", "translation_unrefined", "bridge_translation", "bridge_rotation_deg"):
         yield f"register.noise.{name}", getattr(noise, name) > 0, "> 0"

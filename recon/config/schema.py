@@ -56,9 +56,8 @@ class InputConfig:
 class ModelConfig:
     """The paper's registration model: architecture, matching, alignment, rendering and loss weights.
 
-    Options ending in ``_train`` / ``_test`` apply during training / inference separately, as the paper
-    ablates them (Sec. 5.3). Architecture fields are stored in every checkpoint; a checkpoint only loads
-    into a model with the same architecture.
+    Options ending in ``_train`` / ``_test`` apply during training / inference separately, as the paper ablates them
+    (Sec. 5.3). Architecture fields are stored in every checkpoint, which only loads into the same architecture.
     """
 
     image_height: int = 96
@@ -387,13 +386,14 @@ class TrackingConfig:
     """A model of fewer frames tracks and grows, but its poses are not used yet."""
     every: int = 1
     """Track and fuse every ``every``-th frame between keyframes (and every keyframe); the others are interpolated."""
+    width: int = 320
+    """The image width of the tracking (the model's ray cast, the odometry, the model's integration)."""
     voxel_size: float = 0.01
     """The model TSDF's voxel size in metres ..."""
     trunc_voxel_multiplier: float = 8.0
     """... its truncation distance in voxels ..."""
     weight_threshold: float = 2.0
-    """... and the observation weight a voxel needs to be a surface in the ray cast (less while the model holds
-    fewer frames)."""
+    """... and the observation weight a voxel needs to be a surface in the ray cast (less in a younger model)."""
 
 
 @dataclass

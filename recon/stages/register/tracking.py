@@ -25,8 +25,8 @@ class ModelTracker:
     """Frame-to-model tracking (``register.tracking``): a TSDF (``recon.tsdf.TsdfVolume``) of the frames
     tracked since the model last (re)started, in the model's own world frame (that first frame's camera).
 
-    ``pose`` is the last keyframe's pose in that frame. Frames are fused and ray cast at the odometry's
-    resolution (``refine.width``) and tracked by ``refine_pose`` with ``tracking.method`` and the tighter
+    ``pose`` is the last keyframe's pose in that frame. Frames are fused and ray cast at
+    ``tracking.width`` and tracked by ``refine_pose`` with ``tracking.method`` and the tighter
     ``tracking.depth_outlier``. Only accepted poses are fused, so a wrong pose never enters the model.
     """
 
@@ -72,6 +72,7 @@ class ModelTracker:
         track_cfg = replace(
             cfg.refine,
             method=cfg.tracking.method,
+            width=cfg.tracking.width,
             min_fitness=cfg.refine.min_fitness * coverage,
             depth_outlier=cfg.tracking.depth_outlier,
             depth_huber=cfg.tracking.depth_outlier / 2,
@@ -85,9 +86,9 @@ class ModelTracker:
         return T_model
 
     def _view(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
-        """(colour, depth, intrinsics) of ``frame`` at the odometry's resolution (``subsample_frame``)."""
+        """(colour, depth, intrinsics) of ``frame`` at the tracking's resolution (``subsample_frame``)."""
         cfg = self.config
-        return subsample_frame(frame, min(1.0, cfg.refine.width / frame.depth.shape[1]), cfg.refine.depth_max)
+        return subsample_frame(frame, min(1.0, cfg.tracking.width / frame.depth.shape[1]), cfg.refine.depth_max)
 
 
 def track_between(
