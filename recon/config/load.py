@@ -223,6 +223,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "fuse.block_resolution", fuse.block_resolution >= 2, ">= 2"
     yield "fuse.block_count", fuse.block_count >= 1, ">= 1"
     yield "fuse.every_kth", fuse.every_kth >= 1, ">= 1"
+    yield "fuse.still_motion", fuse.still_motion >= 0, ">= 0 metres (0 = off)"
     yield "fuse.width", fuse.width == 0 or fuse.width >= 16, "0 (the images' own) or >= 16 pixels"
     yield "fuse.depth_min", 0 <= fuse.depth_min < fuse.depth_max, "0 <= fuse.depth_min < fuse.depth_max"
     yield "fuse.trunc_voxel_multiplier", fuse.trunc_voxel_multiplier > 0, "> 0"

@@ -79,12 +79,11 @@ class ModelConfig:
     """Weigh by Lowe's ratio (w = 1 - D1 / D2); off: w = 1 - D1 (feature distance only, the ablation)."""
     matching_train: Literal["full", "coarse_to_fine", "random_grid"] = "coarse_to_fine"
     matching_test: Literal["full", "coarse_to_fine", "random_grid"] = "coarse_to_fine"
-    """``full`` (exact, every point against every point), ``coarse_to_fine`` (shortlist on a pooled grid, then
-    exact among the shortlisted full-resolution pixels) or ``random_grid`` (exact on a random stride-2 subset)."""
+    """``full`` (exact, all against all), ``coarse_to_fine`` (a shortlist of pooled cells, then exact among their
+    pixels) or ``random_grid`` (exact on a random stride-2 subset)."""
     coarse_factor: int = 4
-    """Pooling factor of the coarse grid for ``coarse_to_fine``."""
     coarse_candidates: int = 16
-    """Coarse cells shortlisted per source cell for ``coarse_to_fine``."""
+    """``coarse_to_fine``: the pooling factor of the coarse grid, and the cells shortlisted per source cell."""
     randomized_train: bool = True
     randomized_test: bool = True
     """Randomized optimisation (t subsets, lowest weighted residual wins); off: one fit on all k."""
@@ -110,8 +109,8 @@ class ModelConfig:
     loss_depth: float = 1.0
     loss_corr: float = 0.1
     roll_search_test: list[float] = field(default_factory=list)
-    """Inference: register view b again rolled by each of these angles (degrees) and keep the most confident pose
-    (the encoder is not rotation invariant; about 3x the time per pair with two angles); empty = off."""
+    """Inference: view b also rolled by each of these angles (degrees), the most confident pose kept (about 3x the
+    time per pair with two angles: the encoder is not rotation invariant); empty = off."""
     min_valid_points: int = 400
     """Inference: a frame with fewer valid-depth pixels at the model's resolution fails the pair."""
     min_correspondences: int = 20
@@ -152,8 +151,7 @@ class TrainConfig:
     """Augmentation: view b of each pair rolled about its principal point by a uniform angle in [-roll_deg,
     roll_deg] (an exact camera roll, ``recon.model.augment``), so the model sees large in-plane rotations."""
     photometric: float = 0.0
-    """Augmentation: each view's brightness and contrast as the model sees it scaled by up to 1 +- this (the
-    losses compare the colours as recorded)."""
+    """Augmentation: each view's brightness and contrast as the model sees it (not as the losses do) scaled by 1 +-."""
     blur_probability: float = 0.0
     """Augmentation: the chance that a view reaches the model blurred (Gaussian, sigma 1 pixel)."""
     seed: int = 0
@@ -182,8 +180,7 @@ class PoseGraphConfig:
     include_loops: bool = True
     """False: leave loop edges out (odometry and bridge edges only)."""
     inlier_probability: float = 0.99
-    """Inlier threshold as a chi-square probability (6 degrees of freedom): a loop whose squared whitened
-    residual exceeds the quantile is an outlier. Higher keeps more loops."""
+    """Inlier threshold, a chi-square probability (6 dof): a loop whose squared whitened residual exceeds it is out."""
     inlier_weight: float = 0.5
     """``robust=gnc``: a loop edge is kept when its final GNC weight exceeds this."""
     cauchy_scale: float = 3.0
@@ -223,7 +220,10 @@ class FuseConfig:
     """Depth outside [depth_min, depth_max] metres is ignored."""
     every_kth: int = 1
     """Integrate every k-th frame only ..."""
-    width: int = 0
+    still_motion: float = 0.01
+    """... but one whose camera moved less than this (metres, and x 100 degrees) since the last frame fused, never
+    two in a row, a view the TSDF already holds, with the weight threshold scaled by the share fused (0: off) ..."""
+    width: int = 320
     """... subsampled to this width (``recon.odometry.subsample_frame``; 0: as they are)."""
     weight_threshold: float = 3.0
     """Mesh only voxels observed at least this many times; where fewer than twice this many frames are fused, by at
@@ -386,8 +386,8 @@ class TrackingConfig:
     """A model of fewer frames tracks and grows, but its poses are not used yet."""
     every: int = 1
     """Track and fuse every ``every``-th frame between keyframes (and every keyframe); the others are interpolated."""
-    width: int = 320
-    """The image width of the tracking (the model's ray cast, the odometry, the model's integration)."""
+    width: int = 160
+    """The tracking's image width (the model's ray cast, the odometry, the model's integration)."""
     voxel_size: float = 0.01
     """The model TSDF's voxel size in metres ..."""
     trunc_voxel_multiplier: float = 8.0

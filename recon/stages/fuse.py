@@ -29,6 +29,7 @@ from recon.config import FuseConfig
 from recon.dynamic import DepthView, depth_view, ghost_vertices, moving_pixels
 from recon.errors import ReconError
 from recon.framecache import FrameCache, valid_depth_pixels
+from recon.geometry import invert_pose, rotation_angle_deg
 from recon.odometry import subsample_frame
 from recon.tsdf import TsdfVolume
 from recon.types import Frame, Intrinsics, Mesh
@@ -66,17 +67,17 @@ def fuse_main_segment(
     stats (frames fused, frames without depth, the share of valid depth left out as moving, vertices, triangles,
     unreadable frames). ReconError for an empty mesh.
     """
-    step = max(config.every_kth, 1)
     frame_indices, poses = np.asarray(frame_indices), np.asarray(poses)
-    chosen = range(0, len(frame_indices), step)
-    stats: dict[str, Any] = {"frames": len(chosen), "no_depth": 0}
+    considered = range(0, len(frame_indices), max(config.every_kth, 1))
+    chosen = _distinct_views(poses, considered, config.still_motion)
+    stats: dict[str, Any] = {"frames": len(chosen), "duplicate_views": len(considered) - len(chosen), "no_depth": 0}
     blank = (
         np.zeros((intrinsics.height, intrinsics.width, 3), np.uint8),
         np.zeros((intrinsics.height, intrinsics.width), np.float32),
     )
     valid = moving = 0
     window = _FrameWindow(frames, frame_indices, max(config.moving_neighbours, default=0))
-    view_at = set(np.linspace(0, len(chosen) - 1, min(_GHOST_VIEWS, len(chosen))).round().astype(int) * step)
+    view_at = {chosen[k] for k in np.linspace(0, len(chosen) - 1, min(_GHOST_VIEWS, len(chosen))).round().astype(int)}
     views: list[DepthView] = []
 
     def decoded() -> Iterator[FrameInput]:
@@ -91,17 +92,18 @@ def fuse_main_segment(
                     views.append(depth_view(frame, poses[k]))
                 others = [
                     (other, poses[p])
-                    for p in (k + sign * d for d in config.moving_neighbours for sign in (-1, 1))
-                    if 0 <= p < len(frame_indices) and (other := window.get(p)) is not None
+                    for p in _neighbours(k, chosen, config.moving_neighbours, len(frame_indices))
+                    if (other := window.get(p)) is not None
                 ]
                 mask = moving_pixels(frame, poses[k], others, config.moving_tolerance)
                 valid, moving = valid + int(np.count_nonzero(frame.depth > 0)), moving + int(mask.sum())
                 frame = replace(frame, depth=np.where(mask, np.float32(0.0), frame.depth))
             yield frame if frame is not None else blank
 
-    # every_kth is applied here, so that skipped frames are never decoded.
-    once = replace(config, every_kth=1)
-    mesh = fuse_frames(decoded(), poses[::step], intrinsics, once, progress=progress)
+    # Frames are chosen here, so that skipped frames are never decoded; a voxel seen by the fused frames as often
+    # as the threshold asks of every frame considered is seen as often as that.
+    once = replace(config, every_kth=1, weight_threshold=config.weight_threshold * len(chosen) / len(considered))
+    mesh = fuse_frames(decoded(), poses[chosen], intrinsics, once, progress=progress)
     if mesh.is_empty:
         raise ReconError(
             "fusion produced an empty mesh: check the depth units and fuse.depth_min / fuse.depth_max "
@@ -116,6 +118,36 @@ def fuse_main_segment(
     stats["ghost_vertices"] = int(ghosts.sum()) if ghosts is not None else 0
     stats["unreadable"] = {str(f): reason for f, reason in sorted(frames.unreadable.items())}  # fused blank
     return mesh, stats
+
+
+def _distinct_views(poses: np.ndarray, considered: range, still_motion: float) -> list[int]:
+    """The positions of ``considered`` to fuse: all but those whose camera (``poses``: (M, 4, 4) T_world_cam,
+    metres) moved less than ``still_motion`` metres and ``100 * still_motion`` degrees since the last position
+    fused, never two in a row (so at least every other one is fused). ``still_motion`` 0: all of them."""
+    chosen: list[int] = []
+    skipped_last = False
+    for k in considered:
+        if still_motion > 0 and chosen and not skipped_last:
+            motion = invert_pose(poses[chosen[-1]]) @ poses[k]
+            moved_m, moved_deg = np.linalg.norm(motion[:3, 3]), rotation_angle_deg(motion[:3, :3])
+            if moved_m < still_motion and moved_deg < 100 * still_motion:
+                skipped_last = True
+                continue
+        chosen.append(k)
+        skipped_last = False
+    return chosen
+
+
+def _neighbours(k: int, chosen: list[int], distances: list[int], n: int) -> list[int]:
+    """The positions ``distances`` before and after position ``k`` (of ``n``), each moved to the nearest fused
+    position on its side of ``k`` (a skipped frame is not decoded for the moving-pixel test alone)."""
+    fused = np.asarray(chosen)
+    out = []
+    for target in (k + sign * d for d in distances for sign in (-1, 1)):
+        if 0 <= target < n:
+            side = fused[fused > k] if target > k else fused[fused < k]
+            out.append(int(side[np.argmin(np.abs(side - target))]) if len(side) else target)
+    return list(dict.fromkeys(out))
 
 
 class _FrameWindow:

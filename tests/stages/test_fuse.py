@@ -296,3 +296,25 @@ def test_ghosts_the_pixel_mask_misses_are_cut_from_the_mesh(monkeypatch: pytest.
     before = mesh_accuracy_completeness(masked_only.vertices, surface)["precision"]
     assert stats["ghost_vertices"] > 100
     assert precision > before + 0.02, (precision, before)
+
+
+def test_a_camera_that_hardly_moves_is_fused_every_other_frame() -> None:
+    """Frames within 1 cm and 1 degree of the last one fused add views the TSDF holds: every other one is skipped
+    (never two in a row) and not even decoded, and the mesh is the one of all frames (the weight threshold halves)."""
+    slow = render_sequence(SyntheticConfig(n_frames=30, width=160, height=120, deg_per_frame=0.25))
+    n = len(slow.poses)
+    steps = [invert_pose(a) @ b for a, b in zip(slow.poses[:-1], slow.poses[1:], strict=True)]
+    assert max(np.linalg.norm(T[:3, 3]) for T in steps) < 0.005  # two steps stay within the 1 cm
+
+    def fused(still_motion: float) -> tuple[Mesh, dict, int]:
+        frames = FrameCache(slow.to_sequence(), capacity=1)
+        config = dataclasses.replace(CONFIG, still_motion=still_motion)
+        mesh, stats = fuse_main_segment(frames, np.arange(n), slow.poses, slow.intrinsics, config)
+        return mesh, stats, frames.decodes
+
+    mesh, stats, decodes = fused(0.01)
+    every, every_stats, every_decodes = fused(0.0)
+    assert (stats["frames"], stats["duplicate_views"], decodes) == (n // 2, n // 2, n // 2)
+    assert (every_stats["frames"], every_stats["duplicate_views"], every_decodes) == (n, 0, n)
+    same = mesh_accuracy_completeness(mesh.vertices, every.vertices, VOXEL)
+    assert same["precision"] > 0.97 and same["recall"] > 0.97, same

@@ -228,7 +228,7 @@ def test_the_model_tracks_a_near_guess_and_rejects_a_far_one(
     reads it."""
     frame_a, frame_b, truth = pair
     config = RegisterConfig()
-    config.tracking.method = method
+    config.tracking.method, config.tracking.width = method, 320
     tracker = ModelTracker(config)
     tracker.restart(frame_a)
     assert tracker.volume is not None and tracker.volume.frames_integrated == 1
