@@ -53,7 +53,7 @@ __all__ = ["STAGES", "RunResult", "StageProgress", "StageRecord", "run_pipeline"
 logger = logging.getLogger(__name__)
 
 STAGES = ("train", "register", "loops", "optimize", "fuse", "export")
-STAGE_VERSION = 5
+STAGE_VERSION = 6
 """Part of every fingerprint: bump when a stage's algorithm or stored layout changes, so old runs recompute."""
 
 StageProgress = Callable[[str, int, int], None]

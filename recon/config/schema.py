@@ -273,8 +273,8 @@ class LoopConfig:
     batch_size: int = 8
     """Candidates registered per ``register_many`` call (methods that batch, e.g. ``learned`` on a GPU)."""
     guess_from_estimate: bool = True
-    """Where the pairwise method's pose of a candidate fails, refine the relative pose of the current (chained)
-    estimate instead (within ``register.refine.guess_max_*``), then check it like any other."""
+    """Refine the current (chained) estimate's relative pose of a candidate (within ``register.refine.guess_max_*``)
+    and check it like any other; the pairwise method's pose only where that fails (False: the method's only)."""
 
 
 @dataclass

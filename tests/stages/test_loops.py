@@ -285,16 +285,19 @@ def test_verify_reports_failed_registrations(sequence: Sequence) -> None:
     assert progress == [(1, 2), (2, 2)]
 
 
-def test_verify_refines_the_estimate_where_the_method_fails(loop: SyntheticSequence, sequence: Sequence) -> None:
-    """A refined method whose base always fails: the loop is found only by refining the estimate's relative
-    pose (here the true one, moved 4 cm and 2 deg as drift would)."""
+def test_verify_refines_the_estimate_first(loop: SyntheticSequence, sequence: Sequence) -> None:
+    """A refined method whose base always fails: the loop is found by refining the estimate's relative pose (here
+    the true one, moved 4 cm and 2 deg as drift would), without asking the base method; an estimate beyond the
+    refinement's reach, or the estimate not used, leaves the pair to the method."""
     from recon.config import RegisterConfig
     from recon.pairwise.refined import RefinedRegistration
 
     class Failing:
         name = "failing"
+        asked = 0
 
         def register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
+            Failing.asked += 1
             return PairResult.failed("no luck")
 
     truth = relative_pose(loop.poses[0], loop.poses[133])
@@ -308,9 +311,14 @@ def test_verify_refines_the_estimate_where_the_method_fails(loop: SyntheticSeque
     dt, dr = pose_error(guessed.T_i_j, truth)
     assert dt < 0.005 and dr < 0.3, (dt, dr)
     assert guessed.estimate_translation > 0.02  # it corrects the drifted estimate
+    assert guessed.method == "motion guess" and Failing.asked == 0
+    far = drifted.copy()
+    far[1, :3, 3] += [0.5, 0.0, 0.0]  # beyond register.refine.guess_max_translation
+    (lost,) = verify_candidates(sequence, [(0, 133)], method, far, LoopConfig(), keyframe_ids=ids)
+    assert not lost.accepted and Failing.asked == 1
     off = LoopConfig(guess_from_estimate=False)
     (plain,) = verify_candidates(sequence, [(0, 133)], method, drifted, off, keyframe_ids=ids)
-    assert not plain.accepted and "no luck" in plain.reason
+    assert not plain.accepted and "no luck" in plain.reason and Failing.asked == 2
 
 
 def test_the_loops_stage_verifies_no_more_candidates_than_its_budget(
