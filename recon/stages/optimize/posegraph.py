@@ -42,7 +42,7 @@ import gtsam
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.stats import chi2
+from scipy.special import chdtri  # the chi-square quantile; scipy.stats takes 1.5 s to import
 
 from recon.config import PoseGraphConfig
 from recon.geometry import skew
@@ -200,7 +200,7 @@ def optimize_pose_graph(
         if kernel is not None:
             r2 = np.array([2.0 * between_factor(edges[k]).error(values) for k in loops])
             weights[loops] = 1.0 / (1.0 + r2 / config.cauchy_scale**2)
-            outliers = {k for k, r in zip(loops, r2, strict=True) if r > chi2.ppf(config.inlier_probability, 6)}
+            outliers = {k for k, r in zip(loops, r2, strict=True) if r > chdtri(6, 1.0 - config.inlier_probability)}
             kept = [k for k in used if k not in outliers]
         graph = _build_graph(poses, edges, kept, anchors, config)
 
