@@ -145,6 +145,7 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     summary = report["summary"]
     assert summary["frames"] == 60 and summary["frames_reconstructed"] == 60 and summary["segments"] == 1
     assert summary["keyframes"] == len(keyframes) and summary["edges_bridge"] == 0
+    assert 30 <= summary["frames_fused"] <= 60  # never two frames in a row skipped as a duplicate view
     assert report["metrics"]["ate"]["rmse_m"] < 0.02  # a few cm at most; ~1 mm measured
     assert report["metrics"]["rpe"]["pairs"] == 59
     assert result.ate_rmse_m == report["metrics"]["ate"]["rmse_m"]

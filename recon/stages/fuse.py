@@ -10,7 +10,8 @@ people or objects that moved) are left out, so that they leave no ghosts; after 
 of up to ``_GHOST_VIEWS`` views spread over the segment see through (``recon.dynamic.ghost_vertices``: what the mask
 missed, and the TSDF's bulges behind silhouettes) are removed with their triangles. Connected pieces of the mesh with
 too few triangles (floating specks from depth noise or from outliers seen in a few frames) are removed
-(``remove_small_fragments``).
+(``remove_small_fragments``). A frame whose camera moved less than ``fuse.still_motion`` from the last frame fused adds
+a view the TSDF already holds: it is not fused (nor decoded), never two in a row (``_distinct_views``).
 """
 
 from __future__ import annotations
@@ -59,13 +60,14 @@ def fuse_main_segment(
     config: FuseConfig,
     progress: ProgressCallback | None = None,
 ) -> tuple[Mesh, dict[str, Any]]:
-    """The fuse stage: every ``config.every_kth`` frame of ``frame_indices`` fused at its pose, in canonical order.
+    """The fuse stage: every ``config.every_kth`` frame of ``frame_indices`` fused at its pose (but those that repeat
+    the last fused view, ``config.still_motion``), the mesh in canonical order.
 
     frames: the sequence's frames (a frame that cannot be decoded is fused blank and reported; each is decoded
     once: the frames within the largest of ``moving_neighbours`` of the one being fused are held here).
     frame_indices: (M,) the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its
-    stats (frames fused, frames without depth, the share of valid depth left out as moving, vertices, triangles,
-    unreadable frames). ReconError for an empty mesh.
+    stats (frames fused, frames skipped as duplicate views, frames without depth, the share of valid depth left out
+    as moving, vertices, triangles, unreadable frames). ReconError for an empty mesh.
     """
     frame_indices, poses = np.asarray(frame_indices), np.asarray(poses)
     considered = range(0, len(frame_indices), max(config.every_kth, 1))

@@ -90,6 +90,7 @@ def build_report(
         "loops_kept": kept,
         "loops_rejected": len(loop_rows) - kept,
         "skip_edges_rejected": sum(not r["accepted"] for r in optimized.skip),
+        "frames_fused": fuse_stats.get("frames", 0),
         "mesh_vertices": fuse_stats.get("vertices", 0),
         "mesh_triangles": fuse_stats.get("triangles", 0),
         "moving_depth_share": float(fuse_stats.get("moving_share", 0.0)),
