@@ -133,7 +133,7 @@ def _register_batch(
     With a method that takes guesses and checks its own poses (``RefinedRegistration``) and
     ``config.guess_from_estimate``, the current estimate's relative pose of each candidate is refined and checked
     first (``estimate_from_guess``): a loop within the refinement's reach of the estimate needs no pairwise
-    method (the kitchen: 60% of its candidates, 6 s of 18); the method's pose (``estimate_many``) is taken where
+    method (the kitchen: 46 of its 101 candidates, all kept; the stage 16.5 -> 10.7 s); the method's pose (``estimate_many``) is taken where
     that fails. Its check is not repeated. Any other method's poses are checked here.
     """
     estimate_many = getattr(method, "estimate_many", None)
