@@ -133,8 +133,9 @@ def _register_batch(
     With a method that takes guesses and checks its own poses (``RefinedRegistration``) and
     ``config.guess_from_estimate``, the current estimate's relative pose of each candidate is refined and checked
     first (``estimate_from_guess``): a loop within the refinement's reach of the estimate needs no pairwise
-    method (the kitchen: 46 of its 101 candidates, all kept; the stage 16.5 -> 10.7 s); the method's pose (``estimate_many``) is taken where
-    that fails. Its check is not repeated. Any other method's poses are checked here.
+    method (the kitchen: 46 of its 101 candidates, all kept; the stage 16.5 -> 10.7 s); the method's pose
+    (``estimate_many``) is taken where that fails. Its check is not repeated. Any other method's poses are checked
+    here.
     """
     estimate_many = getattr(method, "estimate_many", None)
     if not callable(estimate_many):
