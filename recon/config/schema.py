@@ -151,7 +151,7 @@ class TrainConfig:
     """Augmentation: view b of each pair rolled about its principal point by a uniform angle in [-roll_deg,
     roll_deg] (an exact camera roll, ``recon.model.augment``), so the model sees large in-plane rotations."""
     photometric: float = 0.0
-    """Augmentation: each view's brightness and contrast, as the model sees it (not the losses), scaled up to 1 +- this."""
+    """Augmentation: brightness and contrast of each view as the model sees it (not the losses), up to 1 +- this."""
     blur_probability: float = 0.0
     """Augmentation: the chance that a view reaches the model blurred (Gaussian, sigma 1 pixel)."""
     seed: int = 0
