@@ -208,7 +208,8 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "register.keyframes.every", reg.keyframes.every >= 1, ">= 1"
     yield "register.keyframes.max_gap", reg.keyframes.max_gap >= 1, ">= 1"
     yield "register.refine.width", reg.refine.width >= 16, ">= 16"
-    yield "register.refine.iterations", len(reg.refine.iterations) > 0, "one entry per pyramid level"
+    for key, levels in (("refine", reg.refine.iterations), ("tracking", reg.tracking.iterations)):
+        yield f"register.{key}.iterations", len(levels) > 0 and min(levels) >= 1, "one entry >= 1 per pyramid level"
     icp = reg.refine.icp
     yield "register.refine.icp.voxels", len(icp.voxels) > 0 and min(icp.voxels) > 0, "positive sizes, metres"
     yield "register.refine.icp.distance", icp.distance > 0, "> 0"

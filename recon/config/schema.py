@@ -333,8 +333,7 @@ class RefineConfig:
     iterations: list[int] = field(default_factory=lambda: [10, 10, 10, 5])
     """Odometry: Gauss-Newton iterations per pyramid level, coarsest first (one entry per level)."""
     depth_max: float = 3.0
-    """Depth beyond this many metres is ignored by the refinement (a structured-light sensor's depth error grows
-    with the square of the range)."""
+    """Depth beyond this many metres is ignored by the refinement (structured-light depth error grows with range squared)."""
     depth_keep: float = 0.5
     """Where less than this fraction of a frame's valid depth lies within ``depth_max``, the pair's limit rises to
     this quantile of the frame's depth (0: never), at most to ``depth_max_far``. Frame-to-model tracking keeps
@@ -377,8 +376,7 @@ class TrackingConfig:
     min_sequence_frames: int = 300
     """Frame-to-model tracking runs on sequences of at least this many frames (0: always)."""
     method: RefineStage = "point-to-plane"
-    """The refinement stages (as ``refine.method``) against the model's ray cast (its colour is too blurred for
-    ``hybrid``)."""
+    """The refinement stages (as ``refine.method``) against the model's ray cast (too blurred for ``hybrid``)."""
     depth_outlier: float = 0.02
     """``refine.depth_outlier`` against the model (the Huber threshold is half of it): a TSDF's silhouettes bulge
     into the band behind objects."""
@@ -388,6 +386,8 @@ class TrackingConfig:
     """Track and fuse every ``every``-th frame between keyframes (and every keyframe); the others are interpolated."""
     width: int = 160
     """The tracking's image width (the model's ray cast, the odometry, the model's integration)."""
+    iterations: list[int] = field(default_factory=lambda: [10, 10, 10, 15])
+    """The tracking odometry's ``refine.iterations`` (15 at the finest level: faster motion needs them to converge)."""
     voxel_size: float = 0.01
     """The model TSDF's voxel size in metres ..."""
     trunc_voxel_multiplier: float = 8.0

@@ -242,6 +242,17 @@ def test_the_model_tracks_a_near_guess_and_rejects_a_far_one(
     assert tracker.volume.frames_integrated == 2
 
 
+def test_the_tracking_odometry_runs_its_own_iterations(pair: tuple[Frame, Frame, np.ndarray]) -> None:
+    """``tracking.iterations`` reaches the odometry against the model: the near guess that the default iterations
+    track is refused after a single Gauss-Newton step (not converged), and nothing is fused."""
+    frame_a, frame_b, truth = pair
+    for iterations, tracked in (([1], False), (TrackingConfig().iterations, True)):
+        tracker = ModelTracker(RegisterConfig(tracking=TrackingConfig(iterations=iterations)))
+        tracker.restart(frame_a)
+        assert (tracker.track(frame_b, perturbed(truth, 0.02, 1.0)) is not None) is tracked
+        assert tracker.volume is not None and tracker.volume.frames_integrated == 1 + tracked
+
+
 class _Truth(PairwiseMethodBase):
     """A pairwise method that answers the true relative pose of the frames' ground truth."""
 

@@ -73,6 +73,7 @@ class ModelTracker:
             cfg.refine,
             method=cfg.tracking.method,
             width=cfg.tracking.width,
+            iterations=cfg.tracking.iterations,
             min_fitness=cfg.refine.min_fitness * coverage,
             depth_outlier=cfg.tracking.depth_outlier,
             depth_huber=cfg.tracking.depth_outlier / 2,
