@@ -333,7 +333,7 @@ class RefineConfig:
     iterations: list[int] = field(default_factory=lambda: [10, 10, 10, 5])
     """Odometry: Gauss-Newton iterations per pyramid level, coarsest first (one entry per level)."""
     depth_max: float = 3.0
-    """Depth beyond this many metres is ignored by the refinement (structured-light depth error grows with range squared)."""
+    """Depth beyond this many metres is ignored by the refinement (structured-light depth error grows as its square)."""
     depth_keep: float = 0.5
     """Where less than this fraction of a frame's valid depth lies within ``depth_max``, the pair's limit rises to
     this quantile of the frame's depth (0: never), at most to ``depth_max_far``. Frame-to-model tracking keeps

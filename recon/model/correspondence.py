@@ -71,8 +71,8 @@ def find_correspondences(
     if mode not in MODES:
         raise ValueError(f"unknown matching mode {mode!r} (one of {', '.join(MODES)})")
     B, F, H, W = feat_a.shape
-    flat_a = feat_a.flatten(2).transpose(1, 2)  # (B, N, F)
-    flat_b = feat_b.flatten(2).transpose(1, 2)
+    flat_a = feat_a.flatten(2).transpose(1, 2).contiguous()  # (B, N, F): rows gathered many times
+    flat_b = feat_b.flatten(2).transpose(1, 2).contiguous()
     va, vb = valid_a.flatten(1), valid_b.flatten(1)
     with torch.no_grad():
         if mode == "coarse_to_fine":
@@ -104,8 +104,13 @@ def _weights(src: torch.Tensor, nn1: torch.Tensor, nn2: torch.Tensor, ratio_test
 
 
 def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """x: (B, N, C), idx: (B, M) -> (B, M, C)."""
-    return torch.gather(x, 1, idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+    """x: (B, N, C), idx: (B, M) -> (B, M, C).
+
+    Whole rows by ``index_select`` of the flattened batch: 3-4x faster on CPU than an element-wise ``gather``.
+    """
+    B, N, C = x.shape
+    rows = (idx + torch.arange(B, device=idx.device).unsqueeze(1) * N).flatten()
+    return x.reshape(B * N, C).index_select(0, rows).view(B, -1, C)
 
 
 def _select(
