@@ -238,6 +238,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "train.roll_deg", 0 <= c.train.roll_deg <= 180, "in [0, 180] degrees"
     yield "train.photometric", 0 <= c.train.photometric < 1, "in [0, 1)"
     yield "train.blur_probability", 0 <= c.train.blur_probability <= 1, "in [0, 1]"
+    yield "train.min_agreement", 0 <= c.train.min_agreement <= 1, "in [0, 1] (0 = every pair counts)"
 
 
 def config_dict(config: Config) -> dict[str, Any]:

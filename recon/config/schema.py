@@ -101,8 +101,7 @@ class ModelConfig:
     all k) or ``distance`` (weighted mean distance; robust to gross outliers, see procrustes.py)."""
     render_mode: Literal["other", "joint"] = "other"
     """``other``: render each view from the other view's cloud (the paper); ``joint``: both clouds (ablation)."""
-    render_radius: float = 2.0
-    """Splat radius in pixels."""
+    render_radius: float = 2.0  # splat radius, pixels
     render_depth_tau: float = 0.05
     """Soft z-buffer temperature in metres: a point this far behind the nearest one weighs e^-1 as much."""
     loss_rgb: float = 1.0
@@ -154,11 +153,12 @@ class TrainConfig:
     """Augmentation: brightness and contrast of each view as the model sees it (not the losses), up to 1 +- this."""
     blur_probability: float = 0.0
     """Augmentation: the chance that a view reaches the model blurred (Gaussian, sigma 1 pixel)."""
+    min_agreement: float = 0.0
+    """A pair counts in the losses only where both renders agree with the recorded depth (the check's tolerance) on
+    at least this share of their pixels: its alignment is right (``recon.model.losses``); 0 = every pair (paper)."""
     seed: int = 0
-    device: str = "auto"
-    """``auto`` (CUDA when present), ``cpu`` or ``cuda[:N]``."""
-    num_threads: int = 1
-    """CPU threads for torch; 0 = torch's default."""
+    device: str = "auto"  # auto (CUDA when present), cpu or cuda[:N]
+    num_threads: int = 1  # CPU threads for torch; 0 = torch's default
     grad_clip: float = 10.0
     """Clip the gradient norm (0 = off); a near-degenerate SVD occasionally gives huge gradients."""
     checkpoint_every: int = 250

@@ -1,5 +1,9 @@
 """The training losses (Sec. 3.5): L1 photometric + L1 depth on valid pixels + weighted residual.
 
+Deviation, off by default (``train.min_agreement``): pairs whose alignment is wrong can be left out of a
+batch's losses, judged by the same renders (their depth agreement), so that wide and rolled training pairs teach only
+where the model already aligns them.
+
 Rendering follows Sec. 3.4: each view is rendered from the *other* view's point cloud moved by the
 estimated pose (``render_mode='other'``), never from the joint cloud, which the paper's ablation shows
 lets a wrong alignment still render well; ``'joint'`` is kept as that ablation.
@@ -16,18 +20,22 @@ from recon.model.network import RegistrationOutput
 from recon.model.procrustes import transform
 from recon.model.render import splat
 
+_AGREE_M, _AGREE_REL = 0.04, 0.03  # depth agreement within max(4 cm, 3 %): the geometric check's defaults
+
 
 @dataclass
 class Losses:
-    """Scalar losses of a batch: total (for backward), rgb (L1 on [0, 1]), depth (L1, m), corr (m^2)."""
+    """Scalar losses of a batch: total (for backward), rgb (L1 on [0, 1]), depth (L1, m), corr (m^2), and the share
+    of its pairs that counted (``min_agreement``; 1 with it off)."""
 
     total: torch.Tensor
     rgb: torch.Tensor
     depth: torch.Tensor
     corr: torch.Tensor
+    counted: torch.Tensor
 
     def as_floats(self) -> dict[str, float]:
-        return {k: float(getattr(self, k).detach()) for k in ("total", "rgb", "depth", "corr")}
+        return {k: float(getattr(self, k).detach()) for k in ("total", "rgb", "depth", "corr", "counted")}
 
 
 def _masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -46,11 +54,13 @@ def render_losses(
     depth_b: torch.Tensor,
     K_b: torch.Tensor,
     config: ModelConfig,
+    min_agreement: float = 0.0,
 ) -> Losses:
     """Render a from b's cloud (moved by T_a_b) and b from a's (moved by T_b_a), compare with the inputs.
 
     rgb_*: (B, 3, H, W) in [0, 1]; depth_*: (B, H, W) metres. Losses count only pixels that the
-    render covers and where the input has depth (the photometric loss needs only coverage).
+    render covers and where the input has depth (the photometric loss needs only coverage), and with
+    ``min_agreement`` > 0 only the pairs whose two renders agree with the recorded depth on that share of them.
     """
     B, _, H, W = rgb_a.shape
     T_a_b = out.T_a_b.float()
@@ -88,8 +98,26 @@ def render_losses(
     )
     target_rgb = torch.cat([rgb_a, rgb_b])
     target_depth = torch.cat([depth_a, depth_b])
+    counted = torch.ones(B, dtype=torch.bool, device=mask.device)
+    if min_agreement > 0:
+        counted = _aligned(dep, target_depth, mask) >= min_agreement
+        mask = mask & counted.repeat(2).view(-1, 1, 1)
     loss_rgb = _masked_l1(img, target_rgb, mask)
     loss_depth = _masked_l1(dep.unsqueeze(1), target_depth.unsqueeze(1), mask & (target_depth > 0))
-    loss_corr = out.corr_residual.mean().float()
+    weight = counted.to(out.corr_residual.dtype)
+    loss_corr = ((out.corr_residual * weight).sum() / weight.sum().clamp_min(1.0)).float()
     total = config.loss_rgb * loss_rgb + config.loss_depth * loss_depth + config.loss_corr * loss_corr
-    return Losses(total, loss_rgb, loss_depth, loss_corr)
+    return Losses(total, loss_rgb, loss_depth, loss_corr, counted.float().mean())
+
+
+@torch.no_grad()
+def _aligned(dep: torch.Tensor, target_depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B,) the lesser of each pair's two shares of rendered pixels with recorded depth that agree with it.
+
+    dep, target_depth, mask: (2B, H, W), pair k's renders at k and B + k. A wrong pose renders the other view's
+    surfaces where this view saw different ones: its losses then teach matches the views do not share.
+    """
+    both = mask & (target_depth > 0)
+    agree = both & ((dep - target_depth).abs() <= torch.clamp(_AGREE_REL * target_depth, min=_AGREE_M))
+    share = agree.flatten(1).sum(1) / both.flatten(1).sum(1).clamp_min(1)
+    return share.view(2, -1).min(0).values

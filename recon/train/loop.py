@@ -314,7 +314,7 @@ def train(
         triples = sampler.sample(tcfg.batch_size, generator)
         batch, inputs = augment(frames.batch(triples, device), tcfg, generator)
         result = model(*inputs, stage="train", generator=generator)
-        losses = render_losses(result, *batch, mcfg)
+        losses = render_losses(result, *batch, mcfg, tcfg.min_agreement)
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         grads_ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in model.parameters())
