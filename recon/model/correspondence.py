@@ -106,7 +106,8 @@ def _weights(src: torch.Tensor, nn1: torch.Tensor, nn2: torch.Tensor, ratio_test
 def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x: (B, N, C), idx: (B, M) -> (B, M, C).
 
-    Whole rows by ``index_select`` of the flattened batch: 3-4x faster on CPU than an element-wise ``gather``.
+    Whole rows by ``index_select`` of the flattened (contiguous) batch, not an element-wise ``gather``: with the
+    features flattened contiguous once, a pair's matching takes 67 ms instead of 72 on one CPU thread.
     """
     B, N, C = x.shape
     rows = (idx + torch.arange(B, device=idx.device).unsqueeze(1) * N).flatten()

@@ -18,10 +18,11 @@ from recon.train.loop import ModelInputs
 
 MODEL = ModelConfig(image_height=48, image_width=64, encoder_width=16)
 GAP = 3
+Pair = tuple[tuple[torch.Tensor, ...], RegistrationOutput, torch.Tensor]
 
 
 @pytest.fixture(scope="module")
-def pair() -> tuple[tuple[torch.Tensor, ...], RegistrationOutput, torch.Tensor]:
+def pair() -> Pair:
     """(the batch of one pair, the untrained model's output on it, the pair's true T_a_b (1, 4, 4))."""
     room = render_sequence(SyntheticConfig(n_frames=GAP + 1, width=128, height=96, seed=2))
     batch = ModelInputs([room.to_sequence()], MODEL.image_height, MODEL.image_width).batch([(0, 0, GAP)], "cpu")
@@ -42,7 +43,7 @@ def _stack(first: RegistrationOutput, second: RegistrationOutput) -> Registratio
     return replace(first, **{f: torch.cat([getattr(first, f), getattr(second, f)]) for f in fields})
 
 
-def test_a_wrong_pose_renders_worse_and_does_not_count_with_min_agreement(pair) -> None:  # noqa: ANN001
+def test_a_wrong_pose_renders_worse_and_does_not_count_with_min_agreement(pair: Pair) -> None:
     batch, out, truth = pair
     off = make_pose(so3_exp(np.radians(15.0) * np.array([0.0, 1.0, 0.0])), np.array([0.3, 0.0, 0.0]))
     good, bad = _at(out, truth), _at(out, truth @ torch.from_numpy(off))
