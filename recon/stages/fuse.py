@@ -79,6 +79,7 @@ def fuse_main_segment(
     )
     valid = moving = 0
     window = _FrameWindow(frames, frame_indices, max(config.moving_neighbours, default=0))
+    fused = np.asarray(chosen)
     view_at = {chosen[k] for k in np.linspace(0, len(chosen) - 1, min(_GHOST_VIEWS, len(chosen))).round().astype(int)}
     views: list[DepthView] = []
 
@@ -94,7 +95,7 @@ def fuse_main_segment(
                     views.append(depth_view(frame, poses[k]))
                 others = [
                     (other, poses[p])
-                    for p in _neighbours(k, chosen, config.moving_neighbours, len(frame_indices))
+                    for p in _neighbours(k, fused, config.moving_neighbours, len(frame_indices))
                     if (other := window.get(p)) is not None
                 ]
                 mask = moving_pixels(frame, poses[k], others, config.moving_tolerance)
@@ -140,10 +141,9 @@ def _distinct_views(poses: np.ndarray, considered: range, still_motion: float) -
     return chosen
 
 
-def _neighbours(k: int, chosen: list[int], distances: list[int], n: int) -> list[int]:
-    """The positions ``distances`` before and after position ``k`` (of ``n``), each moved to the nearest fused
-    position on its side of ``k`` (a skipped frame is not decoded for the moving-pixel test alone)."""
-    fused = np.asarray(chosen)
+def _neighbours(k: int, fused: np.ndarray, distances: list[int], n: int) -> list[int]:
+    """The positions ``distances`` before and after position ``k`` (of ``n``), each moved to the nearest of the
+    ``fused`` positions (M,) on its side of ``k`` (a skipped frame is not decoded for the moving-pixel test alone)."""
     out = []
     for target in (k + sign * d for d in distances for sign in (-1, 1)):
         if 0 <= target < n:
