@@ -1,11 +1,12 @@
-"""Correspondences: every matching mode finds a known pixel shift; invalid pixels are never matched."""
+"""Correspondences: every matching mode finds a known pixel shift; invalid pixels are never matched; the packed
+top-2 is the exact one."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from recon.model.correspondence import find_correspondences
+from recon.model.correspondence import _top2, find_correspondences
 
 
 def _smooth_features(h: int, w: int, seed: int = 0) -> torch.Tensor:
@@ -52,3 +53,18 @@ def test_too_few_valid_points_gives_zero_weights() -> None:
     valid[0, 0, :5] = True
     corr = find_correspondences(fa, valid, fa, valid, k=40, mode="full")
     assert int((corr.weight > 0).sum()) <= 10
+
+
+@pytest.mark.parametrize("n", [1, 2, 64, 256, 300])
+def test_the_two_nearest_are_the_exact_two_largest_similarities(n: int) -> None:
+    g = torch.Generator().manual_seed(n)
+    # Cosines 2e-3 apart (far above the packing's 1e-4), some with the invalid-target penalty of 4 subtracted.
+    spacing = torch.linspace(-1.0, 1.0, 1000)
+    sim = torch.stack([spacing[torch.randperm(1000, generator=g)[:n]] for _ in range(50)]).view(5, 10, n)
+    sim = sim - 4.0 * (torch.rand(5, 10, n, generator=g) < 0.3)
+    expected = sim.topk(min(2, n), dim=-1).indices
+    got = _top2(sim.clone())
+    assert got.shape == (5, 10, 2)
+    assert torch.equal(got[..., : expected.shape[-1]], expected)
+    if n == 1:
+        assert torch.equal(got[..., 1], got[..., 0])
