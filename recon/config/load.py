@@ -236,8 +236,6 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "train.budget", c.train.budget >= 0, ">= 0 (0 = no time limit)"
     yield "train.min_steps", c.train.min_steps >= 0, ">= 0"
     yield "train.roll_deg", 0 <= c.train.roll_deg <= 180, "in [0, 180] degrees"
-    yield "train.roll_consistency", c.train.roll_consistency >= 0, ">= 0 (0 = off)"
-    yield "train.consistency_roll_deg", 0 <= c.train.consistency_roll_deg <= 180, "in [0, 180] degrees"
     yield "train.photometric", 0 <= c.train.photometric < 1, "in [0, 1)"
     yield "train.blur_probability", 0 <= c.train.blur_probability <= 1, "in [0, 1]"
     yield "train.min_agreement", 0 <= c.train.min_agreement <= 1, "in [0, 1] (0 = every pair counts)"

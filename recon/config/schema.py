@@ -125,7 +125,8 @@ class TrainConfig:
     """Unsupervised training (Sec. 4 of the paper): pairs a fixed frame gap apart, Adam, no pose labels."""
 
     steps: int = 100
-    """Steps of ``recon train``; the most steps of ``recon run``'s train stage (fine-tuning on the sequence)."""
+    """The most steps of ``recon run``'s train stage (fine-tuning the shipped model on the sequence itself) and the
+    steps of ``recon train``; ``configs/cpu.yaml`` and ``configs/paper.yaml`` train from scratch."""
     budget: float = 0.2
     """``recon run``: the train stage's time budget as a fraction of a lower bound of the other stages' time
     (frames x the measured seconds to decode and fuse one; ``recon.train.budget``); 0 = no time limit."""
@@ -146,18 +147,15 @@ class TrainConfig:
     gap_jitter: int = 0
     """Draw each pair's gap uniformly from [frame_gap - gap_jitter, frame_gap + gap_jitter]."""
     roll_deg: float = 0.0
-    """Augmentation: view b rolled about its principal point by up to +- this (``recon.model.augment``)."""
-    roll_consistency: float = 0.0
-    """Weight of the self-supervised roll term (``recon.model.losses.roll_consistency``): view a's features against
-    those of its copy rolled by up to +- ``consistency_roll_deg``; 0 = the paper's losses only."""
-    consistency_roll_deg: float = 90.0
+    """Augmentation: view b of each pair rolled about its principal point by a uniform angle in [-roll_deg,
+    roll_deg] (an exact camera roll, ``recon.model.augment``), so the model sees large in-plane rotations."""
     photometric: float = 0.0
     """Augmentation: brightness and contrast of each view as the model sees it (not the losses), up to 1 +- this."""
     blur_probability: float = 0.0
     """Augmentation: the chance that a view reaches the model blurred (Gaussian, sigma 1 pixel)."""
     min_agreement: float = 0.0
-    """A pair counts in the losses only where both renders agree with the recorded depth on at least this share of
-    their pixels (``recon.model.losses``); 0 = every pair (paper)."""
+    """A pair counts in the losses only where both renders agree with the recorded depth (the check's tolerance) on
+    at least this share of their pixels: its alignment is right (``recon.model.losses``); 0 = every pair (paper)."""
     seed: int = 0
     device: str = "auto"  # auto (CUDA when present), cpu or cuda[:N]
     num_threads: int = 1  # CPU threads for torch; 0 = torch's default
@@ -166,8 +164,10 @@ class TrainConfig:
     checkpoint_every: int = 250
     log_every: int = 10
     val_every: int = 250
-    val_pairs: int = 16  # validation pairs (ground truth for monitoring only, never in the loss)
-    cache_frames: int = 4000  # resized frames kept in memory (about 90 KB each at 96 x 128)
+    val_pairs: int = 16
+    """Validation pairs (from sequences with ground truth; monitoring only, never in the loss)."""
+    cache_frames: int = 4000
+    """Resized frames kept in memory (about 90 KB each at 96 x 128)."""
 
 
 @dataclass

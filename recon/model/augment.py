@@ -19,7 +19,7 @@ from torch.nn import functional
 
 from recon.types import Frame
 
-__all__ = ["blur", "jitter_photometric", "roll_frame", "roll_grid", "roll_pose", "roll_views"]
+__all__ = ["blur", "jitter_photometric", "roll_frame", "roll_pose", "roll_views"]
 
 
 def roll_pose(angle_deg: float) -> np.ndarray:
@@ -31,25 +31,6 @@ def roll_pose(angle_deg: float) -> np.ndarray:
     return T
 
 
-def roll_grid(K: torch.Tensor, angles_deg: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """Where each pixel of a view rolled by ``angles_deg`` samples the unrolled view: (B, H, W, 2) ``grid_sample``
-    coordinates (x, y in [-1, 1], ``align_corners=True``). K: (B, 3, 3); angles_deg: (B,) counter-clockwise."""
-    B = K.shape[0]
-    a = torch.deg2rad(angles_deg.to(torch.float32))
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=torch.float32, device=K.device),
-        torch.arange(W, dtype=torch.float32, device=K.device),
-        indexing="ij",
-    )
-    fx, fy, cx, cy = (K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2])
-    fx, fy, cx, cy = (x.to(torch.float32).view(B, 1, 1) for x in (fx, fy, cx, cy))
-    x, y = (u - cx) / fx, (v - cy) / fy  # (B, H, W) normalised coordinates of each output pixel
-    c, s = torch.cos(a).view(B, 1, 1), torch.sin(a).view(B, 1, 1)
-    # A pixel of the rolled view shows the source at the inverse rotation of its normalised coordinates.
-    xs, ys = c * x - s * y, s * x + c * y
-    return torch.stack([2 * (cx + fx * xs) / (W - 1) - 1, 2 * (cy + fy * ys) / (H - 1) - 1], dim=-1)
-
-
 def roll_views(
     rgb: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, angles_deg: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -58,7 +39,20 @@ def roll_views(
     rgb: (B, 3, H, W); depth: (B, H, W) metres; K: (B, 3, 3); angles_deg: (B,) counter-clockwise in the image.
     Returns (rgb, depth) of the same shapes; the intrinsics are unchanged.
     """
-    grid = roll_grid(K.to(rgb.device), angles_deg, *rgb.shape[2:])
+    B, _, H, W = rgb.shape
+    a = torch.deg2rad(angles_deg.to(torch.float32))
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=torch.float32, device=rgb.device),
+        torch.arange(W, dtype=torch.float32, device=rgb.device),
+        indexing="ij",
+    )
+    fx, fy, cx, cy = (K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2])
+    fx, fy, cx, cy = (x.to(torch.float32).view(B, 1, 1) for x in (fx, fy, cx, cy))
+    x, y = (u - cx) / fx, (v - cy) / fy  # (B, H, W) normalised coordinates of each output pixel
+    c, s = torch.cos(a).view(B, 1, 1), torch.sin(a).view(B, 1, 1)
+    # A pixel of the rolled view shows the source at the inverse rotation of its normalised coordinates.
+    xs, ys = c * x - s * y, s * x + c * y
+    grid = torch.stack([2 * (cx + fx * xs) / (W - 1) - 1, 2 * (cy + fy * ys) / (H - 1) - 1], dim=-1)
     rolled_rgb = functional.grid_sample(
         rgb, grid.to(rgb.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
     )

@@ -4,12 +4,6 @@ Deviation, off by default (``train.min_agreement``): pairs whose alignment is wr
 batch's losses, judged by the same renders (their depth agreement), so that wide and rolled training pairs teach only
 where the model already aligns them.
 
-Deviation, off by default (``train.roll_consistency``): a self-supervised term that teaches the features in-plane
-rotation, which the paper's losses on upright handheld video never ask of them (the shipped model lost a third of its
-accuracy on rolled pairs, and fine-tunes on rolled pairs under the paper's losses alone did not learn it). A view and
-its copy rolled about the principal point correspond pixel for pixel, known exactly without any pose: an InfoNCE loss
-makes each rolled pixel's feature nearest to its own pixel's among sampled pixels of the view.
-
 Rendering follows Sec. 3.4: each view is rendered from the *other* view's point cloud moved by the
 estimated pose (``render_mode='other'``), never from the joint cloud, which the paper's ablation shows
 lets a wrong alignment still render well; ``'joint'`` is kept as that ablation.
@@ -17,37 +11,31 @@ lets a wrong alignment still render well; ``'joint'`` is kept as that ablation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
-from torch.nn import functional
 
 from recon.config import ModelConfig
-from recon.model.augment import roll_grid
 from recon.model.network import RegistrationOutput
 from recon.model.procrustes import transform
 from recon.model.render import splat
 
 _AGREE_M, _AGREE_REL = 0.04, 0.03  # depth agreement within max(4 cm, 3 %): the geometric check's defaults
-_BORDER = 9  # rolled pixels this close to the rolled-in blank corners are not sampled (about half the receptive field)
-_NEAR_PX = 3.0  # sampled pixels nearer than this are not each other's negatives: neighbours look alike
 
 
 @dataclass
 class Losses:
-    """Scalar losses of a batch: total (for backward), rgb (L1 on [0, 1]), depth (L1, m), corr (m^2), the share
-    of its pairs that counted (``min_agreement``; 1 with it off) and roll."""
+    """Scalar losses of a batch: total (for backward), rgb (L1 on [0, 1]), depth (L1, m), corr (m^2), and the share
+    of its pairs that counted (``min_agreement``; 1 with it off)."""
 
     total: torch.Tensor
     rgb: torch.Tensor
     depth: torch.Tensor
     corr: torch.Tensor
     counted: torch.Tensor
-    roll: torch.Tensor = field(default_factory=lambda: torch.zeros(()))
-    """The roll-consistency term (``roll_consistency``; 0 when it is off), already in ``total`` with its weight."""
 
     def as_floats(self) -> dict[str, float]:
-        return {k: float(getattr(self, k).detach()) for k in ("total", "rgb", "depth", "corr", "counted", "roll")}
+        return {k: float(getattr(self, k).detach()) for k in ("total", "rgb", "depth", "corr", "counted")}
 
 
 def _masked_l1(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -133,51 +121,3 @@ def _aligned(dep: torch.Tensor, target_depth: torch.Tensor, mask: torch.Tensor) 
     agree = both & ((dep - target_depth).abs() <= torch.clamp(_AGREE_REL * target_depth, min=_AGREE_M))
     share = agree.flatten(1).sum(1) / both.flatten(1).sum(1).clamp_min(1)
     return share.view(2, -1).min(0).values
-
-
-def roll_consistency(
-    feat: torch.Tensor,
-    feat_rolled: torch.Tensor,
-    depth_rolled: torch.Tensor,
-    K: torch.Tensor,
-    angles_deg: torch.Tensor,
-    generator: torch.Generator,
-    samples: int = 1024,
-    temperature: float = 0.1,
-) -> torch.Tensor:
-    """InfoNCE between the features of views and of their rolled copies at pixels that correspond exactly.
-
-    feat, feat_rolled: (B, F, H, W) unit features of the views and of the views rolled by ``angles_deg`` (B,)
-    (``recon.model.augment.roll_views``); depth_rolled: (B, H, W) the rolled depth (0 outside the view); K: (B, 3, 3).
-    ``samples`` rolled pixels with depth, away from the blank corners, are drawn per view; each one's positive is
-    the unrolled feature where it came from (bilinear), the others' positives are its negatives. Returns the mean of
-    both directions' cross-entropy (a scalar; log(samples) at chance).
-    """
-    B, F, H, W = feat.shape
-    grid = roll_grid(K, angles_deg, H, W)
-    inside = functional.grid_sample(
-        torch.ones_like(depth_rolled).unsqueeze(1), grid, mode="bilinear", padding_mode="zeros", align_corners=True
-    )
-    inside = -functional.max_pool2d(-(inside > 0.999).float(), _BORDER, stride=1, padding=_BORDER // 2)
-    usable = (inside[:, 0] > 0) & (depth_rolled > 0)
-    losses = []
-    for b in range(B):
-        pool = usable[b].flatten().nonzero()[:, 0]
-        if pool.numel() < 2:
-            continue
-        pick = pool[torch.randperm(pool.numel(), generator=generator)[:samples].to(pool.device)]
-        anchors = feat_rolled[b].flatten(1)[:, pick].T  # (N, F)
-        where = grid[b].flatten(0, 1)[pick].view(1, 1, -1, 2)
-        positives = functional.normalize(
-            functional.grid_sample(feat[b : b + 1], where, mode="bilinear", align_corners=True)[0, :, 0].T, dim=1
-        )
-        logits = anchors @ positives.T / temperature  # (N, N), the diagonal the positives
-        uv = torch.stack([pick % W, pick // W], 1).to(logits.dtype)
-        near = torch.cdist(uv, uv) < _NEAR_PX
-        near.fill_diagonal_(False)
-        logits = logits.masked_fill(near, float("-inf"))
-        target = torch.arange(pick.numel(), device=logits.device)
-        losses.append(0.5 * (functional.cross_entropy(logits, target) + functional.cross_entropy(logits.T, target)))
-    if not losses:
-        return feat.sum() * 0.0
-    return torch.stack(losses).mean()

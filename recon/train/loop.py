@@ -30,7 +30,7 @@ from recon.io.formats.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
 from recon.model.augment import blur, jitter_photometric, roll_views
 from recon.model.inputs import resize_frame, to_batch
-from recon.model.losses import Losses, render_losses, roll_consistency
+from recon.model.losses import render_losses
 from recon.model.network import stored_model_config
 from recon.types import Sequence
 
@@ -219,33 +219,6 @@ def augment(
     return clean, (seen_a, depth_a, K_a, seen_b, depth_b, K_b)
 
 
-def step_losses(
-    model: RegistrationModel,
-    batch: tuple[torch.Tensor, ...],
-    inputs: tuple[torch.Tensor, ...],
-    tcfg: TrainConfig,
-    generator: torch.Generator,
-) -> Losses:
-    """A training step's losses: the paper's on the pair (``render_losses``) and, with ``train.roll_consistency``,
-    the roll term on view a and its copy rolled by up to +- ``train.consistency_roll_deg`` (one encoder pass).
-
-    batch, inputs: the pair as the losses and as the model see it (``augment``).
-    """
-    if tcfg.roll_consistency <= 0:
-        result = model(*inputs, stage="train", generator=generator)
-        return render_losses(result, *batch, model.config, tcfg.min_agreement)
-    rgb_a, depth_a, K_a, rgb_b, depth_b, K_b = inputs
-    B = rgb_a.shape[0]
-    angles = tcfg.consistency_roll_deg * (2 * torch.rand(B, generator=generator) - 1)
-    rolled_rgb, rolled_depth = roll_views(rgb_a, depth_a, K_a, angles)
-    feats = model.encoder(torch.cat([rgb_a, rgb_b, rolled_rgb], 0))
-    result = model.align(feats[:B], depth_a, K_a, feats[B : 2 * B], depth_b, K_b, "train", generator)
-    losses = render_losses(result, *batch, model.config, tcfg.min_agreement)
-    losses.roll = roll_consistency(feats[:B], feats[2 * B :], rolled_depth, K_a, angles.to(K_a.device), generator)
-    losses.total = losses.total + tcfg.roll_consistency * losses.roll
-    return losses
-
-
 def _split_config(config: Config | TrainConfig, model_config: ModelConfig | None) -> tuple[ModelConfig, TrainConfig]:
     if isinstance(config, Config):
         return (model_config or config.model), config.train
@@ -340,7 +313,8 @@ def train(
                 break
         triples = sampler.sample(tcfg.batch_size, generator)
         batch, inputs = augment(frames.batch(triples, device), tcfg, generator)
-        losses = step_losses(model, batch, inputs, tcfg, generator)
+        result = model(*inputs, stage="train", generator=generator)
+        losses = render_losses(result, *batch, mcfg, tcfg.min_agreement)
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         grads_ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in model.parameters())

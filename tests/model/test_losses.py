@@ -1,5 +1,4 @@
-"""The training losses: a wrong pose costs more than the true one; ``min_agreement`` leaves it out; the roll term
-knows which pixels correspond."""
+"""The training losses: a wrong pose costs more than the true one; ``min_agreement`` leaves it out."""
 
 from __future__ import annotations
 
@@ -12,8 +11,7 @@ import torch
 from recon.config import ModelConfig
 from recon.geometry import invert_pose, make_pose, so3_exp
 from recon.model import RegistrationModel
-from recon.model.augment import roll_grid
-from recon.model.losses import render_losses, roll_consistency
+from recon.model.losses import render_losses
 from recon.model.network import RegistrationOutput
 from recon.synthetic import SyntheticConfig, render_sequence
 from recon.train.loop import ModelInputs
@@ -60,22 +58,3 @@ def test_a_wrong_pose_renders_worse_and_does_not_count_with_min_agreement(pair: 
     for name in ("rgb", "depth", "total"):
         assert float(getattr(gated, name)) == pytest.approx(float(getattr(plain_good, name)), rel=1e-5)
     assert float(render_losses(_stack(good, bad), *both, MODEL).depth) > float(plain_good.depth)
-
-
-def test_the_roll_term_is_low_where_the_rolled_features_are_those_of_the_pixels_they_came_from() -> None:
-    B, F, H, W = 2, 32, 48, 64
-    feat = torch.nn.functional.normalize(torch.randn(B, F, H, W, generator=torch.Generator().manual_seed(0)), dim=1)
-    K = torch.tensor([[60.0, 0.0, 31.5], [0.0, 62.0, 23.5], [0.0, 0.0, 1.0]]).expand(B, 3, 3)
-    angles = torch.tensor([40.0, -25.0])
-    grid = roll_grid(K, angles, H, W)
-    # The features a perfectly roll-invariant encoder would give the rolled views.
-    rolled = torch.nn.functional.normalize(torch.nn.functional.grid_sample(feat, grid, align_corners=True), dim=1)
-    depth = torch.ones(B, H, W)
-
-    def term(angle: torch.Tensor) -> float:
-        return float(roll_consistency(feat, rolled, depth, K, angle, torch.Generator().manual_seed(1), samples=256))
-
-    chance = float(np.log(256))
-    assert term(angles) < 0.05 * chance
-    assert term(-angles) > 0.7 * chance  # the roll the other way pairs each pixel with another one
-    assert term(torch.zeros(B)) > 0.7 * chance

@@ -14,7 +14,7 @@ from recon.errors import ReconError
 from recon.io.formats.checkpoint import load_checkpoint
 from recon.model import RegistrationModel
 from recon.synthetic import SyntheticConfig, render_sequence
-from recon.train.loop import ModelInputs, _validation_pairs, augment, step_losses, train, validate
+from recon.train.loop import ModelInputs, _validation_pairs, augment, train, validate
 from recon.types import Sequence
 
 MODEL = ModelConfig(image_height=48, image_width=64, encoder_width=16, subsets_test=50)
@@ -99,19 +99,3 @@ def test_augmentations_roll_both_copies_of_b_and_jitter_only_what_the_model_sees
     assert torch.equal(clean[0], batch[0]) and torch.equal(clean[1], batch[1])  # view a as recorded
     assert not torch.equal(clean[4], batch[4]) and torch.equal(seen[4], clean[4])  # b rolled for both
     assert not torch.equal(seen[0], clean[0]) and not torch.equal(seen[3], clean[3])  # colours: the model's only
-
-
-def test_the_roll_term_adds_to_the_papers_losses_and_trains_the_encoder() -> None:
-    sequence = render_sequence(SyntheticConfig(n_frames=6, width=160, height=120)).to_sequence()
-    batch = ModelInputs([sequence], 48, 64).batch([(0, 0, 3), (0, 1, 4)], torch.device("cpu"))
-    torch.manual_seed(0)
-    model = RegistrationModel(MODEL).train()
-    plain = step_losses(model, batch, batch, TrainConfig(), torch.Generator().manual_seed(0))
-    assert plain.as_floats()["roll"] == 0.0
-    with_roll = step_losses(model, batch, batch, TrainConfig(roll_consistency=0.5), torch.Generator().manual_seed(0))
-    got = with_roll.as_floats()
-    assert got["roll"] > 1.0  # an untrained encoder is far from roll invariant
-    paper_part = got["rgb"] + got["depth"] + MODEL.loss_corr * got["corr"]
-    assert got["total"] == pytest.approx(paper_part + 0.5 * got["roll"], rel=1e-4)
-    with_roll.roll.backward()
-    assert float(model.encoder.stem[0].weight.grad.abs().sum()) > 0
