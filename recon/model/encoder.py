@@ -8,8 +8,11 @@ configurable width (64 in the paper, 32 by default for CPU speed).
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from recon.model.precision import compute_dtype
 
@@ -63,3 +66,14 @@ class Encoder(nn.Module):
             x = self.head(x)
         # Normalise in float32: cosine similarities downstream need the precision.
         return nn.functional.normalize(x.float(), dim=1).contiguous()
+
+    def fold_batchnorm(self) -> Encoder:
+        """A copy for inference with each BatchNorm folded into the convolution before it (its running statistics):
+        the same features to float rounding, fewer passes over the feature maps. This encoder is unchanged."""
+        folded = copy.deepcopy(self).eval()
+        folded.stem[0], folded.stem[1] = fuse_conv_bn_eval(folded.stem[0], folded.stem[1]), nn.Identity()
+        blocks = {id(b): b for b in (*folded.stage1, *folded.stage2)}  # stage2 may be stage1 (shared weights)
+        for block in blocks.values():
+            block.conv1, block.bn1 = fuse_conv_bn_eval(block.conv1, block.bn1), nn.Identity()
+            block.conv2, block.bn2 = fuse_conv_bn_eval(block.conv2, block.bn2), nn.Identity()
+        return folded.to(memory_format=torch.channels_last)

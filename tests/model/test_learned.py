@@ -124,7 +124,7 @@ def test_each_frame_is_encoded_once_and_the_poses_do_not_change() -> None:
     pairs = [(f0, f1), (f1, f2), (f0, f2)]
     cached = LearnedRegistration.from_random_init(0, SMALL)
     encoded: list[int] = []
-    cached.model.encoder.register_forward_hook(lambda _m, inputs, _o: encoded.append(len(inputs[0])))
+    cached.encoder.register_forward_hook(lambda _m, inputs, _o: encoded.append(len(inputs[0])))
     together = cached.register_many(pairs)
     assert sum(encoded) == 3  # three frames, three encodings, for six views
     for (a, b), result in zip(pairs, together, strict=True):
