@@ -107,13 +107,12 @@ class ModelConfig:
     loss_rgb: float = 1.0
     loss_depth: float = 1.0
     loss_corr: float = 0.1
-    roll_search_test: list[float] = field(default_factory=list)
-    """Inference: view b also rolled by each of these angles (degrees), the most confident pose kept (about 3x the
-    time per pair with two angles: the encoder is not rotation invariant); empty = off."""
-    min_valid_points: int = 400
-    """Inference: a frame with fewer valid-depth pixels at the model's resolution fails the pair."""
-    min_correspondences: int = 20
-    """Inference: fewer correspondences with a positive weight than this fails the pair."""
+    roll_search_test: list[float] = field(default_factory=lambda: [-40.0, 40.0])
+    roll_search_below: float = 0.2
+    """Inference: where a pose's confidence is below ``roll_search_below``, view b is also registered rolled by each
+    of these angles (degrees) and the most confident pose kept (the encoder is not rotation invariant); [] = off."""
+    min_valid_points: int = 400  # inference: fewer valid-depth pixels at the model's size fail the pair
+    min_correspondences: int = 20  # inference: fewer correspondences with a positive weight fail the pair
     inlier_threshold: float = 0.05
     """Inference: residual (metres) under which a correspondence counts for the confidence."""
     seed: int = 0

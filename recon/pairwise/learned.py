@@ -147,12 +147,20 @@ class LearnedRegistration(PairwiseMethodBase):
         B = len(views_a)
         out = self.model.align(feats[:B], depth_a, K_a, feats[B:], depth_b, K_b, stage="test", generator=generator)
         results = [self._result(out, i) for i in range(B)]
-        if self.config.roll_search_test:
-            results = [
-                self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1])
-                for i, result in enumerate(results)
-            ]
-        return results
+        return [
+            self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1]) if self._unsure(result) else result
+            for i, result in enumerate(results)
+        ]
+
+    def _unsure(self, result: PairResult) -> bool:
+        """Whether the roll search should try: it is on and ``result`` failed or its confidence is below
+        ``model.roll_search_below``. Chosen on the training frames (RedKitchen 0-799, SUN3D fragment 1, pairs 20-60
+        apart, upright and rolled by up to 60 degrees): below 0.1-0.3 the search finds every rolled pair it finds at
+        all, and it then runs on 1.5% of the upright held-out pairs (a third of the training frames' wide ones, most
+        of them wrong at any roll)."""
+        return bool(self.config.roll_search_test) and (
+            not result.success or result.confidence < self.config.roll_search_below
+        )
 
     def _roll_search(
         self, first: PairResult, feat_a: torch.Tensor, depth_a: torch.Tensor, K_a: torch.Tensor, view_b: tuple

@@ -20,7 +20,7 @@ from recon.pairwise.learned import LearnedRegistration
 from recon.synthetic import SyntheticConfig, render_sequence
 from recon.types import Frame
 
-SMALL = ModelConfig(image_height=48, image_width=64, min_valid_points=200)
+SMALL = ModelConfig(image_height=48, image_width=64, min_valid_points=200, roll_search_test=[])
 
 
 @pytest.fixture(scope="module")
@@ -136,14 +136,23 @@ def test_each_frame_is_encoded_once_and_the_poses_do_not_change() -> None:
     assert sum(encoded) == 4
 
 
-def test_the_roll_search_recovers_a_pair_rolled_by_sixty_degrees(frames: list[Frame]) -> None:
+def test_the_roll_search_recovers_a_pair_rolled_by_sixty_degrees_and_runs_only_where_unsure(
+    frames: list[Frame],
+) -> None:
     """View b rolled by 60 degrees in-plane: the shipped encoder (trained on upright video) matches it poorly, the
-    roll search (b rolled back by 40 degrees among its hypotheses) finds the pose; the roll is composed out of it."""
+    roll search (b rolled back by 40 degrees among its hypotheses) finds the pose; the roll is composed out of it.
+    The default searches only below a confidence of ``roll_search_below``: not the upright pair."""
     a, b = frames[0], roll_frame(frames[1], 60.0)
     truth = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
-    plain = LearnedRegistration().register(a, b)
-    searched = LearnedRegistration(roll_search_test=[-40.0, 40.0]).register(a, b)
-    assert searched.success
+    plain = LearnedRegistration(roll_search_test=[]).register(a, b)
+    method = LearnedRegistration()
+    encoded: list[int] = []
+    method.encoder.register_forward_hook(lambda _m, inputs, _o: encoded.append(len(inputs[0])))
+    upright = method.register(a, frames[1])
+    assert upright.confidence >= method.config.roll_search_below and sum(encoded) == 2  # both frames, no search
+    searched = method.register(a, b)
+    assert sum(encoded) == 2 + 1 + 2  # a cached; b; b at the two search angles
+    assert plain.confidence < method.config.roll_search_below < searched.confidence
     error = rotation_angle_deg(searched.T_a_b[:3, :3] @ truth[:3, :3].T)
     plain_error = rotation_angle_deg(plain.T_a_b[:3, :3] @ truth[:3, :3].T) if plain.success else 180.0
     assert error < 2.0 and error < plain_error
