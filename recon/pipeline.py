@@ -298,9 +298,10 @@ class _Run:
 
     def _compute_loops(self) -> LoopsResult:
         loops, check = self.config.loops, self.config.register.check
-        return detect_loops(
-            self._frames(), self.get("register"), self.method(), loops, check, self._stage_progress("loops")
-        )
+        with checkpoints.roll_searching(self.base_method(), loops.roll_search):
+            return detect_loops(
+                self._frames(), self.get("register"), self.method(), loops, check, self._stage_progress("loops")
+            )
 
     def _compute_optimize(self) -> OptimizeResult:
         register: RegisterResult = self.get("register")

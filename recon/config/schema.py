@@ -267,13 +267,14 @@ class LoopConfig:
     max_estimate_translation: float = 0.0
     """Reject a loop whose pose differs from the current estimate's relative pose by more than this many
     metres (0 = off: drift is what loops correct, so this only suits a trusted estimate)."""
-    max_estimate_rotation_deg: float = 0.0
-    """The same for rotation, degrees (0 = off)."""
-    batch_size: int = 8
-    """Candidates registered per ``register_many`` call (methods that batch, e.g. ``learned`` on a GPU)."""
+    max_estimate_rotation_deg: float = 0.0  # the same for rotation, degrees (0 = off)
+    batch_size: int = 8  # candidates per ``register_many`` call (methods that batch, e.g. ``learned`` on a GPU)
     guess_from_estimate: bool = True
     """Refine the current (chained) estimate's relative pose of a candidate (within ``register.refine.guess_max_*``)
     and check it like any other; the pairwise method's pose only where that fails (False: the method's only)."""
+    roll_search: bool = False
+    """The learned method's roll search (``model.roll_search_test``) for loop candidates too (most that reach it do
+    not overlap: 5-7 s more on the kitchen, nothing gained; the refined estimate above is roll-agnostic)."""
 
 
 @dataclass

@@ -91,6 +91,8 @@ class LearnedRegistration(PairwiseMethodBase):
         self.model = model.to(self.device).eval()
         # Inference only: the BatchNorms folded into their convolutions (the same features, a frame 12% faster).
         self.encoder = self.model.encoder.fold_batchnorm()
+        self.roll_search = True
+        """False: no roll search whatever the confidence (``recon.stages.checkpoints.roll_searching``: loops)."""
         self.config = model.config
         self.batch_size = max(1, batch_size)
         self.feature_cache = 64
@@ -153,13 +155,15 @@ class LearnedRegistration(PairwiseMethodBase):
         ]
 
     def _unsure(self, result: PairResult) -> bool:
-        """Whether the roll search should try: it is on and ``result`` failed or its confidence is below
-        ``model.roll_search_below``. Chosen on the training frames (RedKitchen 0-799, SUN3D fragment 1, pairs 20-60
-        apart, upright and rolled by up to 60 degrees): below 0.1-0.3 the search finds every rolled pair it finds at
-        all, and it then runs on 1.5% of the upright held-out pairs (a third of the training frames' wide ones, most
-        of them wrong at any roll)."""
-        return bool(self.config.roll_search_test) and (
-            not result.success or result.confidence < self.config.roll_search_below
+        """Whether the roll search should try: it is on (``roll_search``, ``model.roll_search_test``) and ``result``
+        failed or its confidence is below ``model.roll_search_below``. Chosen on the training frames (RedKitchen
+        0-799, SUN3D fragment 1, pairs 20-60 apart, upright and rolled by up to 60 degrees): below 0.1-0.3 the
+        search finds every rolled pair it finds at all, and it then runs on 1.5% of the upright held-out pairs (a
+        third of the training frames' wide ones, most of them wrong at any roll)."""
+        return (
+            self.roll_search
+            and bool(self.config.roll_search_test)
+            and (not result.success or result.confidence < self.config.roll_search_below)
         )
 
     def _roll_search(

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -104,3 +106,17 @@ def _model_options(model: ModelConfig) -> dict[str, Any]:
 
     defaults = dataclasses.asdict(ModelConfig())
     return {k: v for k, v in dataclasses.asdict(model).items() if v != defaults[k] and k not in ARCHITECTURE_FIELDS}
+
+
+@contextmanager
+def roll_searching(method: PairwiseMethod, on: bool) -> Iterator[None]:
+    """Inside, the learned method's roll search (``model.roll_search_test``) is on or off; another method is left
+    as it is. The loops stage's candidates are searched only with ``loops.roll_search``."""
+    if not hasattr(method, "roll_search"):
+        yield
+        return
+    saved, method.roll_search = method.roll_search, on
+    try:
+        yield
+    finally:
+        method.roll_search = saved
