@@ -91,8 +91,7 @@ class LearnedRegistration(PairwiseMethodBase):
         self.model = model.to(self.device).eval()
         # Inference only: the BatchNorms folded into their convolutions (the same features, a frame 12% faster).
         self.encoder = self.model.encoder.fold_batchnorm()
-        self.roll_search = True
-        """False: no roll search whatever the confidence (``recon.stages.checkpoints.roll_searching``: loops)."""
+        self.roll_search = True  # False: no roll search at any confidence (``recon.stages.checkpoints.roll_searching``)
         self.config = model.config
         self.batch_size = max(1, batch_size)
         self.feature_cache = 64
