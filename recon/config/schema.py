@@ -107,7 +107,7 @@ class ModelConfig:
     loss_rgb: float = 1.0
     loss_depth: float = 1.0
     loss_corr: float = 0.1
-    roll_search_test: list[float] = field(default_factory=lambda: [-40.0, 40.0])
+    roll_search_test: list[float] = field(default_factory=lambda: [-45.0, -20.0, 20.0, 45.0])
     roll_search_below: float = 0.2
     """Inference: where a pose's confidence is below ``roll_search_below``, view b is also registered rolled by each
     of these angles (degrees) and the most confident pose kept (the encoder is not rotation invariant); [] = off."""

@@ -158,7 +158,8 @@ class LearnedRegistration(PairwiseMethodBase):
         failed or its confidence is below ``model.roll_search_below``. Chosen on the training frames (RedKitchen
         0-799, SUN3D fragment 1, pairs 20-60 apart, upright and rolled by up to 60 degrees): below 0.1-0.3 the
         search finds every rolled pair it finds at all, and it then runs on 1.5% of the upright held-out pairs (a
-        third of the training frames' wide ones, most of them wrong at any roll)."""
+        third of the training frames' wide ones, most of them wrong at any roll). On the same frames the angles
+        -45, -20, 20, 45 found more rolled pairs than -40, 40 or -60, -30, 30, 60 (``pipelines/pairwise``)."""
         return (
             self.roll_search
             and bool(self.config.roll_search_test)

@@ -140,7 +140,7 @@ def test_the_roll_search_recovers_a_pair_rolled_by_sixty_degrees_and_runs_only_w
     frames: list[Frame],
 ) -> None:
     """View b rolled by 60 degrees in-plane: the shipped encoder (trained on upright video) matches it poorly, the
-    roll search (b rolled back by 40 degrees among its hypotheses) finds the pose; the roll is composed out of it.
+    roll search (b rolled back by 45 degrees among its hypotheses) finds the pose; the roll is composed out of it.
     The default searches only below a confidence of ``roll_search_below``: not the upright pair."""
     a, b = frames[0], roll_frame(frames[1], 60.0)
     truth = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
@@ -151,7 +151,7 @@ def test_the_roll_search_recovers_a_pair_rolled_by_sixty_degrees_and_runs_only_w
     upright = method.register(a, frames[1])
     assert upright.confidence >= method.config.roll_search_below and sum(encoded) == 2  # both frames, no search
     searched = method.register(a, b)
-    assert sum(encoded) == 2 + 1 + 2  # a cached; b; b at the two search angles
+    assert sum(encoded) == 2 + 1 + len(method.config.roll_search_test)  # a cached; b; b at each search angle
     assert plain.confidence < method.config.roll_search_below < searched.confidence
     error = rotation_angle_deg(searched.T_a_b[:3, :3] @ truth[:3, :3].T)
     plain_error = rotation_angle_deg(plain.T_a_b[:3, :3] @ truth[:3, :3].T) if plain.success else 180.0

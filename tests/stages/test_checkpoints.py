@@ -30,7 +30,7 @@ def test_the_roll_search_is_switched_off_inside_and_back_on_after() -> None:
     assert sum(encoded) == 2 and method.roll_search  # both frames, no search; restored
     assert first.confidence < method.config.roll_search_below  # so that outside, the search runs
     method.register(a, roll_frame(seq[6], 60.0))
-    assert sum(encoded) == 2 + 1 + 2
+    assert sum(encoded) == 2 + 1 + len(method.config.roll_search_test)
     sift = make_method("sift")
     with roll_searching(sift, True):
         assert not hasattr(sift, "roll_search")
