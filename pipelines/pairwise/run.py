@@ -81,12 +81,10 @@ HARD_ROWS: list[Row] = [
     LEARNED_ROWS[0],
     LEARNED_ROWS[1],
     ("learned (shipped): no roll search", "learned", {"roll_search_test": []}),
-    ("learned (shipped): roll search on every pair", "learned", {"roll_search_below": 2.0}),
 ]
 """``--hard``: every registry method, the shipped and the untrained network (by default with the roll search where a
-pose's confidence is below ``model.roll_search_below``), and the shipped one without the search and with it on every
-pair (b also rolled by each ``model.roll_search_test`` angle, the most confident pose kept); ``--checkpoint``: one
-row more."""
+pose's confidence is below ``model.roll_search_below``), and the shipped one without the search (``--checkpoint``: one
+row more)."""
 
 SUBSETS = (5, 10, 20, 50, 100, 200)
 """Paper Table 3: the number of random correspondence subsets at inference (80 correspondences each)."""

@@ -170,7 +170,9 @@ class LearnedRegistration(PairwiseMethodBase):
         self, first: PairResult, feat_a: torch.Tensor, depth_a: torch.Tensor, K_a: torch.Tensor, view_b: tuple
     ) -> PairResult:
         """The best of ``first`` and the poses found with view b rolled by each of ``model.roll_search_test``
-        degrees (``recon.model.augment.roll_views``; the roll composed back out of the pose), by confidence.
+        degrees (``recon.model.augment.roll_views``; the roll composed back out of the pose), by confidence; a rolled
+        pose must itself reach ``model.roll_search_below`` (without that, 3 of 980 upright RedKitchen pairs took a
+        wrong rolled pose, more confident than their right but unsure first one).
 
         A camera roll of 60 degrees defeats an encoder trained on upright video; rolled by the opposite of a
         nearby search angle, b is nearly upright again."""
@@ -184,7 +186,8 @@ class LearnedRegistration(PairwiseMethodBase):
                 feat_a[None], depth_a[None], K_a[None], feat, depth, K_b, stage="test", generator=generator
             )
             rolled = self._result(out, 0, roll_pose(angle))
-            if rolled.success and (not best.success or rolled.confidence > best.confidence):
+            sure = rolled.success and rolled.confidence >= self.config.roll_search_below
+            if sure and (not best.success or rolled.confidence > best.confidence):
                 best = rolled
         return best
 
