@@ -110,7 +110,7 @@ class ModelConfig:
     roll_search_test: list[float] = field(default_factory=lambda: [-45.0, -20.0, 20.0, 45.0])
     roll_search_below: float = 0.2
     """Inference: where a pose's confidence is below ``roll_search_below``, view b is also registered rolled by each
-    of these angles (degrees) and the most confident pose kept (the encoder is not rotation invariant); [] = off."""
+    of these angles (degrees); a rolled pose as sure replaces it if more confident ([] = off; ``recon.pairwise``)."""
     min_valid_points: int = 400  # inference: fewer valid-depth pixels at the model's size fail the pair
     min_correspondences: int = 20  # inference: fewer correspondences with a positive weight fail the pair
     inlier_threshold: float = 0.05

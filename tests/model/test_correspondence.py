@@ -58,7 +58,7 @@ def test_too_few_valid_points_gives_zero_weights() -> None:
 @pytest.mark.parametrize("n", [1, 2, 64, 256, 300])
 def test_the_two_nearest_are_the_exact_two_largest_similarities(n: int) -> None:
     g = torch.Generator().manual_seed(n)
-    # Cosines 2e-3 apart (far above the packing's 1e-4), some with the invalid-target penalty of 4 subtracted.
+    # Cosines 2e-3 apart (far above the fixed point's 6e-7 step), some with the invalid-target penalty of 4 subtracted.
     spacing = torch.linspace(-1.0, 1.0, 1000)
     sim = torch.stack([spacing[torch.randperm(1000, generator=g)[:n]] for _ in range(50)]).view(5, 10, n)
     sim = sim - 4.0 * (torch.rand(5, 10, n, generator=g) < 0.3)
