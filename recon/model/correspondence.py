@@ -30,7 +30,9 @@ import torch
 logger = logging.getLogger(__name__)
 
 MODES = ("full", "coarse_to_fine", "random_grid")
-_INVALID_PENALTY = 4.0  # cosine similarity is >= -1: subtracting 4 ranks invalid targets last
+_OFFSET = 5.0  # added to every similarity by the matmul itself: valid targets' in [4, 6], so all are >= 0
+_INVALID_PENALTY = 4.0  # cosine similarity is >= -1: subtracting 4 ranks invalid targets last (in [0, 2])
+_FIXED = float(1 << 20)  # fixed-point steps per unit of similarity in the nearest-neighbour searches (``_top2``)
 _CHUNK = 2048  # source rows per dense block: bounds memory at CHUNK x N floats
 
 
@@ -144,22 +146,22 @@ def _select(
     return s_idx, d1, weight * ok_top
 
 
-def _extend(feat: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
-    """Append one column so that one matmul also masks invalid targets.
+def _source(feat: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+    """(B, N, F) source features -> (B, N, F + 1): scaled, and a column of ``scale`` to meet ``_target``'s last one."""
+    return torch.cat([feat * scale if scale != 1.0 else feat, torch.full_like(feat[..., :1], scale)], -1)
 
-    feat: (B, N, F). Sources (valid None) get a 1, targets get -4 where invalid, so their
-    similarity drops below any valid target's.
-    """
-    if valid is None:
-        extra = torch.ones_like(feat[..., :1])
-    else:
-        extra = (~valid).to(feat.dtype).unsqueeze(-1) * -_INVALID_PENALTY
+
+def _target(feat: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """(B, N, F) target features, (B, N) bool -> (B, N, F + 1), so that one matmul with ``_source(x, scale)`` gives
+    ``scale * (cos + 5)`` for valid targets and ``scale * (cos + 1)`` for invalid ones: every similarity >= 0 and
+    every invalid target below every valid one, with no pass over the similarities after the matmul."""
+    extra = _OFFSET - _INVALID_PENALTY * (~valid).to(feat.dtype).unsqueeze(-1)
     return torch.cat([feat, extra], -1)
 
 
 def _dense_top2(src: torch.Tensor, dst: torch.Tensor, valid_dst: torch.Tensor) -> torch.Tensor:
     """Exact two nearest neighbours by cosine: src (B, Ns, F), dst (B, Nd, F) -> (B, Ns, 2) indices into dst."""
-    s_ext, d_ext = _extend(src, None), _extend(dst, valid_dst)
+    s_ext, d_ext = _source(src, _FIXED), _target(dst, valid_dst)
     out = torch.empty(src.shape[0], src.shape[1], 2, dtype=torch.int64, device=src.device)
     for b in range(src.shape[0]):
         for start in range(0, src.shape[1], _CHUNK):
@@ -223,30 +225,42 @@ def _coarse_to_fine(
     c = min(c, ca.shape[1])
     # The shortlist may be in bf16 (the exact float32 top-2 follows). Two matmuls rather than one shared
     # matrix: transposing the (Nc, Nc) matrix for column-wise top-c costs 4x a matmul on CPU.
-    sim = torch.bmm(_extend(ca, None).to(dtype), _extend(cb, cvb).to(dtype).transpose(1, 2))
-    top_ab = sim.topk(c, dim=2).indices  # (B, Nc, c) cells of b
-    sim = torch.bmm(_extend(cb, None).to(dtype), _extend(ca, cva).to(dtype).transpose(1, 2))
-    top_ba = sim.topk(c, dim=2).indices  # (B, Nc, c) cells of a
+    top_ab = _shortlist(torch.bmm(_source(ca).to(dtype), _target(cb, cvb).to(dtype).transpose(1, 2)), c)
+    top_ba = _shortlist(torch.bmm(_source(cb).to(dtype), _target(ca, cva).to(dtype).transpose(1, 2)), c)
     cells = _cell_pixels(H, W, s, feat_a.device)  # (Nc, s*s)
     src = cells.flatten().expand(B, -1)  # block order of the sources
-    nn_ab = _refine(feat_a, feat_b, valid_b, top_ab, cells, s)
-    nn_ba = _refine(feat_b, feat_a, valid_a, top_ba, cells, s)
+    # Each view's pixels in block order once, as the source of one direction and the target of the other.
+    blocks_a, blocks_b = _blocks(feat_a, s).flatten(1, 2), _blocks(feat_b, s).flatten(1, 2)
+    valid_blocks_a = _blocks(valid_a.unsqueeze(1), s).flatten(1, 2)[..., 0]
+    valid_blocks_b = _blocks(valid_b.unsqueeze(1), s).flatten(1, 2)[..., 0]
+    nn_ab = _refine(blocks_a, blocks_b, valid_blocks_b, top_ab, cells)
+    nn_ba = _refine(blocks_b, blocks_a, valid_blocks_a, top_ba, cells)
     return src, nn_ab, src, nn_ba
 
 
+def _shortlist(sim: torch.Tensor, c: int) -> torch.Tensor:
+    """(B, Nc, c) indices of the ``c`` largest of each row of ``sim`` (B, Nc, Nc'), non-negative floats.
+
+    Non-negative IEEE floats order as their bits read as integers, and ``topk`` over integers is a third faster than
+    over floats (no NaN to order): the same cells, 2.9 -> 1.9 ms a direction here.
+    """
+    bits = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}[sim.dtype]
+    return sim.view(bits).topk(c, dim=2).indices
+
+
 def _refine(
-    feat_s: torch.Tensor, feat_d: torch.Tensor, valid_d: torch.Tensor, top: torch.Tensor, cells: torch.Tensor, s: int
+    blocks_s: torch.Tensor, blocks_d: torch.Tensor, valid_d: torch.Tensor, top: torch.Tensor, cells: torch.Tensor
 ) -> torch.Tensor:
     """Exact top-2 of every source pixel over the pixels of its cell's shortlisted target cells.
 
-    feat_s, feat_d: (B, F, H, W); valid_d: (B, H, W); top: (B, Nc, c) shortlisted target cells per
-    source cell; cells: (Nc, s*s). Returns (B, Nc * s * s, 2) target pixel indices, sources in block order.
+    blocks_s, blocks_d: (B, Nc * s * s, F) features in block order (``_blocks``); valid_d: (B, Nc * s * s) bool, the
+    same order; top: (B, Nc, c) shortlisted target cells per source cell; cells: (Nc, s*s). Returns
+    (B, Nc * s * s, 2) target pixel indices, sources in block order.
     """
     B, Nc, c = top.shape
-    s2 = s * s
-    src = _extend(_blocks(feat_s, s).flatten(1, 2), None).view(B, Nc, s2, -1)  # (B, Nc, s2, F+1)
-    valid_blocks = _blocks(valid_d.unsqueeze(1), s).flatten(1, 2)[..., 0]  # (B, Nc * s2)
-    dst = _extend(_blocks(feat_d, s).flatten(1, 2), valid_blocks).view(B * Nc, -1)  # one row per cell
+    s2 = cells.shape[1]
+    src = _source(blocks_s, _FIXED).view(B, Nc, s2, -1)  # (B, Nc, s2, F+1)
+    dst = _target(blocks_d, valid_d).view(B * Nc, -1)  # one row per cell
     # Whole cells are contiguous rows: index_select copies them 10x faster than an element-wise gather.
     rows = (top + torch.arange(B, device=top.device).view(B, 1, 1) * Nc).flatten()
     gathered = dst.index_select(0, rows).view(B, Nc, c * s2, -1)  # (B, Nc, M, F+1)
@@ -261,12 +275,15 @@ _PACKED_BITS = 8  # up to 256 candidates: their position in the low bits of the 
 
 
 def _top2(sim: torch.Tensor) -> torch.Tensor:
-    """Indices (..., 2) of the two largest entries along the last dim (overwrites ``sim``).
+    """Indices (..., 2) of the two largest entries along the last dim of ``sim``: similarities in fixed-point steps,
+    non-negative floats below 2^23 (``_source(x, _FIXED)`` against ``_target``).
 
-    Up to 256 entries (the coarse-to-fine candidates), each similarity is fixed point with its position in the low 8
-    bits, and two ``amax`` passes over the integers find both: a pair's matching 63 -> 53 ms on one CPU thread, against
-    two ``argmax`` passes (``topk(2)`` is no faster). The fixed point's step, 6e-7, can only reorder candidates that
-    close (float32 cosines of unit vectors are no more precise). Longer rows: ``topk``. A single entry is both.
+    Up to 256 entries (the coarse-to-fine candidates), each similarity becomes an integer with its position in the low
+    8 bits, and two ``amax`` passes over the integers find both: a pair's matching 63 -> 53 ms on one CPU thread,
+    against two ``argmax`` passes (``topk(2)`` is no faster). The fixed point's step, 2^-20 of a cosine, can only
+    reorder candidates that close (float32 cosines of unit vectors are no more precise). The matmul itself scales and
+    offsets the similarities, so no pass over them comes before the integer conversion. Longer rows: ``topk``. A
+    single entry is both.
     """
     n = sim.shape[-1]
     if n == 1:
@@ -274,8 +291,8 @@ def _top2(sim: torch.Tensor) -> torch.Tensor:
     if n > 1 << _PACKED_BITS:
         return sim.topk(2, dim=-1).indices
     low = (1 << _PACKED_BITS) - 1
-    # sim + 5 is in [0, 6] (cosines, and -4 for invalid targets): 6 * 2^20 << 8 still fits an int32.
-    packed = sim.add_(5.0).mul_(float(1 << 20)).to(torch.int32).bitwise_left_shift_(_PACKED_BITS)
+    # At most 6 * 2^20 steps, shifted 8 bits left: still within an int32.
+    packed = sim.to(torch.int32).bitwise_left_shift_(_PACKED_BITS)
     packed.bitwise_or_(torch.arange(n, dtype=torch.int32, device=sim.device))
     i1 = (packed.amax(-1, keepdim=True) & low).long()
     packed.scatter_(-1, i1, -1)

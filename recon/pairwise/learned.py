@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import logging
 import time
+import weakref
 from collections import OrderedDict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,11 +30,30 @@ from recon.model.augment import roll_pose, roll_views
 from recon.model.inputs import resize_frame, to_batch
 from recon.model.procrustes import transform
 from recon.pairwise.base import PairwiseMethodBase, correspondence_information, register_method
-from recon.types import Frame, PairResult
+from recon.types import Frame, Intrinsics, PairResult
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "default.pt"
+
+
+@dataclass
+class _CachedFrame:
+    """A frame's model inputs (``LearnedRegistration._prepare``) and, once encoded, its (F, H, W) features.
+
+    The features stand while the frame's colour image is the same object, the inputs while its depth image and
+    intrinsics are the same too (a stage may pair one image with other depth). The depth is held weakly: the cache
+    keeps no full-size depth alive.
+    """
+
+    color: np.ndarray
+    depth: weakref.ref
+    intrinsics: Intrinsics
+    prepared: tuple[np.ndarray, np.ndarray, np.ndarray]
+    features: torch.Tensor | None = None
+
+    def prepares(self, frame: Frame) -> bool:
+        return self.depth() is frame.depth and self.intrinsics == frame.intrinsics
 
 
 class LearnedRegistration(PairwiseMethodBase):
@@ -95,7 +116,7 @@ class LearnedRegistration(PairwiseMethodBase):
         self.config = model.config
         self.batch_size = max(1, batch_size)
         self.feature_cache = 64
-        self._feature_cache: OrderedDict[int, tuple[np.ndarray, torch.Tensor]] = OrderedDict()
+        self._frames: OrderedDict[int, _CachedFrame] = OrderedDict()
 
     def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
         return self.register_many([(frame_a, frame_b)])[0]
@@ -131,11 +152,17 @@ class LearnedRegistration(PairwiseMethodBase):
         return [r if r is not None else PairResult.failed("not registered") for r in results]
 
     def _prepare(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The frame at the model's size (``resize_frame``: colour, depth with 0 where invalid, K), from the cache."""
+        cached = self._cached(frame)
+        if cached is not None and cached.prepares(frame):
+            return cached.prepared
         color, depth = np.asarray(frame.color), np.asarray(frame.depth, dtype=np.float32)
         if color.ndim != 3 or color.shape[2] != 3 or depth.ndim != 2:
             raise ValueError(f"expected (H, W, 3) colour and (H, W) depth, got {color.shape} and {depth.shape}")
         depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-        return resize_frame(color, depth, frame.intrinsics, self.config.image_height, self.config.image_width)
+        prepared = resize_frame(color, depth, frame.intrinsics, self.config.image_height, self.config.image_width)
+        self._remember(frame, prepared, cached.features if cached is not None else None)  # features: same image
+        return prepared
 
     @torch.no_grad()
     def _run(self, views_a: list[tuple[Frame, tuple]], views_b: list[tuple[Frame, tuple]]) -> list[PairResult]:
@@ -195,34 +222,39 @@ class LearnedRegistration(PairwiseMethodBase):
         """(N, F, H, W) encoder features of the views' frames, each frame encoded once while it is cached.
 
         A keyframe takes part in several edges and loop candidates. At inference its features do not depend on the
-        pair (eval-mode BatchNorm), so they are kept per frame (by identity of its colour image: a frame decoded
-        again is encoded again) for the ``feature_cache`` most recently used frames.
+        pair (eval-mode BatchNorm), so they are kept per frame with its resized arrays (by identity of its colour
+        image: a frame decoded again is prepared and encoded again) for the ``feature_cache`` most recently used
+        frames.
         """
-        found: list[torch.Tensor | None] = [self._cached(frame) for frame, _ in views]
+        found: list[torch.Tensor | None] = []
         todo: dict[int, list[int]] = {}
         for k, (frame, _) in enumerate(views):
+            cached = self._cached(frame)
+            found.append(cached.features if cached is not None else None)
             if found[k] is None:
                 todo.setdefault(id(frame.color), []).append(k)
         if todo:
             first = [ks[0] for ks in todo.values()]
             rgb, _, _ = to_batch(*zip(*(views[k][1] for k in first), strict=True), device=self.device)
             for ks, feat in zip(todo.values(), self.encoder(rgb), strict=True):
-                self._store(views[ks[0]][0], feat)
+                self._remember(*views[ks[0]], feat)
                 for k in ks:
                     found[k] = feat
         return torch.stack(found)  # type: ignore[arg-type]
 
-    def _cached(self, frame: Frame) -> torch.Tensor | None:
-        entry = self._feature_cache.get(id(frame.color))
-        if entry is None or entry[0] is not frame.color:
+    def _cached(self, frame: Frame) -> _CachedFrame | None:
+        entry = self._frames.get(id(frame.color))
+        if entry is None or entry.color is not frame.color:
             return None
-        self._feature_cache.move_to_end(id(frame.color))
-        return entry[1]
+        self._frames.move_to_end(id(frame.color))
+        return entry
 
-    def _store(self, frame: Frame, feat: torch.Tensor) -> None:
-        self._feature_cache[id(frame.color)] = (frame.color, feat)
-        while len(self._feature_cache) > self.feature_cache:
-            self._feature_cache.popitem(last=False)
+    def _remember(self, frame: Frame, prepared: tuple, features: torch.Tensor | None = None) -> None:
+        entry = _CachedFrame(frame.color, weakref.ref(frame.depth), frame.intrinsics, prepared, features)
+        self._frames[id(frame.color)] = entry
+        self._frames.move_to_end(id(frame.color))
+        while len(self._frames) > self.feature_cache:
+            self._frames.popitem(last=False)
 
     def _result(self, out: Any, i: int, T_b_rolled: np.ndarray | None = None) -> PairResult:
         """Pair i of ``out``; ``T_b_rolled``: b was rolled (``roll_pose``), composed out of pose and points."""

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from recon.model.correspondence import _top2, find_correspondences
+from recon.model.correspondence import _FIXED, _source, _target, _top2, find_correspondences
 
 
 def _smooth_features(h: int, w: int, seed: int = 0) -> torch.Tensor:
@@ -57,14 +57,19 @@ def test_too_few_valid_points_gives_zero_weights() -> None:
 
 @pytest.mark.parametrize("n", [1, 2, 64, 256, 300])
 def test_the_two_nearest_are_the_exact_two_largest_similarities(n: int) -> None:
+    """Through the scaled and offset matmul (``_source``, ``_target``) into ``_top2``: the two most similar valid
+    targets (invalid ones only where fewer are valid), as float64 cosines rank them."""
     g = torch.Generator().manual_seed(n)
-    # Cosines 2e-3 apart (far above the fixed point's 6e-7 step), some with the invalid-target penalty of 4 subtracted.
-    spacing = torch.linspace(-1.0, 1.0, 1000)
-    sim = torch.stack([spacing[torch.randperm(1000, generator=g)[:n]] for _ in range(50)]).view(5, 10, n)
-    sim = sim - 4.0 * (torch.rand(5, 10, n, generator=g) < 0.3)
-    expected = sim.topk(min(2, n), dim=-1).indices
-    got = _top2(sim.clone())
-    assert got.shape == (5, 10, 2)
+    src = torch.nn.functional.normalize(torch.randn(50, 8, generator=g), dim=1)
+    dst = torch.nn.functional.normalize(torch.randn(n, 8, generator=g), dim=1)
+    valid = torch.rand(n, generator=g) > 0.3
+    ranked = src.double() @ dst.double().T - 4.0 * (~valid).double()
+    top3 = ranked.topk(min(3, n), dim=-1).values
+    assert (top3[:, :-1] - top3[:, 1:]).min() > 1e-5 if n > 2 else True  # no near-ties to break
+    expected = ranked.topk(min(2, n), dim=-1).indices
+    sim = _source(src[None], _FIXED) @ _target(dst[None], valid[None]).transpose(1, 2)
+    got = _top2(sim)[0]
+    assert got.shape == (50, 2)
     assert torch.equal(got[..., : expected.shape[-1]], expected)
     if n == 1:
         assert torch.equal(got[..., 1], got[..., 0])

@@ -136,6 +136,23 @@ def test_each_frame_is_encoded_once_and_the_poses_do_not_change() -> None:
     assert sum(encoded) == 4
 
 
+def test_a_cached_image_paired_with_other_depth_is_registered_with_that_depth() -> None:
+    """The cache keeps a frame's resized depth with its features: an image reused with other depth (a stage masking or
+    rescaling it) must not be registered with the cached depth, though its features are reused."""
+    seq = render_sequence(SyntheticConfig(n_frames=12, width=128, height=96)).to_sequence()
+    a, b = seq[0], seq[3]
+    b_far = Frame(b.index, b.timestamp, b.color, b.depth * 1.5, b.intrinsics)
+    method = LearnedRegistration.from_random_init(0, SMALL)
+    encoded: list[int] = []
+    method.encoder.register_forward_hook(lambda _m, inputs, _o: encoded.append(len(inputs[0])))
+    near = method.register(a, b)
+    far = method.register(a, b_far)
+    assert sum(encoded) == 2  # b's image is encoded once for both depths
+    fresh = LearnedRegistration.from_random_init(0, SMALL).register(a, b_far)
+    np.testing.assert_allclose(far.T_a_b, fresh.T_a_b, atol=1e-5)
+    assert np.linalg.norm(far.T_a_b[:3, 3] - near.T_a_b[:3, 3]) > 1e-3  # the scaled depth moved the pose
+
+
 def test_the_roll_search_recovers_a_pair_rolled_by_sixty_degrees_and_runs_only_where_unsure(
     frames: list[Frame],
 ) -> None:
