@@ -34,6 +34,7 @@ _OFFSET = 5.0  # added to every similarity by the matmul itself: valid targets' 
 _INVALID_PENALTY = 4.0  # cosine similarity is >= -1: subtracting 4 ranks invalid targets last (in [0, 2])
 _FIXED = float(1 << 20)  # fixed-point steps per unit of similarity in the nearest-neighbour searches (``_top2``)
 _CHUNK = 2048  # source rows per dense block: bounds memory at CHUNK x N floats
+_CANDIDATE_FLOATS = 1 << 20  # gathered candidate features per block of source cells in ``_refine`` (4 MB)
 
 
 @dataclass
@@ -262,13 +263,17 @@ def _refine(
     src = _source(blocks_s, _FIXED).view(B, Nc, s2, -1)  # (B, Nc, s2, F+1)
     dst = _target(blocks_d, valid_d).view(B * Nc, -1)  # one row per cell
     # Whole cells are contiguous rows: index_select copies them 10x faster than an element-wise gather.
-    rows = (top + torch.arange(B, device=top.device).view(B, 1, 1) * Nc).flatten()
-    gathered = dst.index_select(0, rows).view(B, Nc, c * s2, -1)  # (B, Nc, M, F+1)
-    sim = torch.matmul(src, gathered.transpose(-1, -2))  # (B, Nc, s2, M)
-    best = _top2(sim)  # (B, Nc, s2, 2) positions among the candidates
-    cand = cells[top].flatten(2)  # (B, Nc, M) pixel indices, same order as ``gathered``
-    nn = torch.gather(cand.unsqueeze(2).expand(-1, -1, s2, -1), 3, best)
-    return nn.flatten(1, 2)
+    rows = top + torch.arange(B, device=top.device).view(B, 1, 1) * Nc
+    cand = cells[top].flatten(2)  # (B, Nc, M) pixel indices, in the order of the gathered candidates
+    # A few source cells at a time: each block's candidates (a 96 x 128 view's all at once: 26 MB) stay in cache and
+    # reuse freed memory, where all of them at once are fresh pages to fault in on every call.
+    step = max(1, _CANDIDATE_FLOATS // (B * c * s2 * src.shape[-1]))
+    nn = []
+    for a in range(0, Nc, step):
+        gathered = dst.index_select(0, rows[:, a : a + step].flatten()).view(B, -1, c * s2, src.shape[-1])
+        best = _top2(torch.matmul(src[:, a : a + step], gathered.transpose(-1, -2)))  # (B, n, s2, 2) positions
+        nn.append(torch.gather(cand[:, a : a + step].unsqueeze(2).expand(-1, -1, s2, -1), 3, best))
+    return torch.cat(nn, 1).flatten(1, 2)
 
 
 _PACKED_BITS = 8  # up to 256 candidates: their position in the low bits of the similarity (``_top2``)
