@@ -30,8 +30,8 @@ import torch
 logger = logging.getLogger(__name__)
 
 MODES = ("full", "coarse_to_fine", "random_grid")
-_OFFSET = 5.0  # added to every similarity by the matmul itself: valid targets' in [4, 6], so all are >= 0
-_INVALID_PENALTY = 4.0  # cosine similarity is >= -1: subtracting 4 ranks invalid targets last (in [0, 2])
+_INVALID_PENALTY = 4.0  # cosine similarity is >= -1: subtracting 4 ranks invalid targets last
+_OFFSET = 5.0  # added to the fine similarities by the matmul itself: valid targets' in [4, 6], invalid in [0, 2]
 _FIXED = float(1 << 20)  # fixed-point steps per unit of similarity in the nearest-neighbour searches (``_top2``)
 _CHUNK = 2048  # source rows per dense block: bounds memory at CHUNK x N floats
 _CANDIDATE_FLOATS = 1 << 20  # gathered candidate features per block of source cells in ``_refine`` (4 MB)
@@ -152,11 +152,12 @@ def _source(feat: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
     return torch.cat([feat * scale if scale != 1.0 else feat, torch.full_like(feat[..., :1], scale)], -1)
 
 
-def _target(feat: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def _target(feat: torch.Tensor, valid: torch.Tensor, offset: float = _OFFSET) -> torch.Tensor:
     """(B, N, F) target features, (B, N) bool -> (B, N, F + 1), so that one matmul with ``_source(x, scale)`` gives
-    ``scale * (cos + 5)`` for valid targets and ``scale * (cos + 1)`` for invalid ones: every similarity >= 0 and
-    every invalid target below every valid one, with no pass over the similarities after the matmul."""
-    extra = _OFFSET - _INVALID_PENALTY * (~valid).to(feat.dtype).unsqueeze(-1)
+    ``scale * (cos + offset)`` for valid targets and ``scale * (cos + offset - 4)`` for invalid ones: every invalid
+    target below every valid one and, with the default offset, every similarity >= 0, with no pass over the
+    similarities after the matmul."""
+    extra = offset - _INVALID_PENALTY * (~valid).to(feat.dtype).unsqueeze(-1)
     return torch.cat([feat, extra], -1)
 
 
@@ -226,8 +227,8 @@ def _coarse_to_fine(
     c = min(c, ca.shape[1])
     # The shortlist may be in bf16 (the exact float32 top-2 follows). Two matmuls rather than one shared
     # matrix: transposing the (Nc, Nc) matrix for column-wise top-c costs 4x a matmul on CPU.
-    top_ab = _shortlist(torch.bmm(_source(ca).to(dtype), _target(cb, cvb).to(dtype).transpose(1, 2)), c)
-    top_ba = _shortlist(torch.bmm(_source(cb).to(dtype), _target(ca, cva).to(dtype).transpose(1, 2)), c)
+    top_ab = _shortlist(torch.bmm(_source(ca).to(dtype), _target(cb, cvb, 1.0).to(dtype).transpose(1, 2)), c)
+    top_ba = _shortlist(torch.bmm(_source(cb).to(dtype), _target(ca, cva, 1.0).to(dtype).transpose(1, 2)), c)
     cells = _cell_pixels(H, W, s, feat_a.device)  # (Nc, s*s)
     src = cells.flatten().expand(B, -1)  # block order of the sources
     # Each view's pixels in block order once, as the source of one direction and the target of the other.
@@ -240,10 +241,13 @@ def _coarse_to_fine(
 
 
 def _shortlist(sim: torch.Tensor, c: int) -> torch.Tensor:
-    """(B, Nc, c) indices of the ``c`` largest of each row of ``sim`` (B, Nc, Nc'), non-negative floats.
+    """(B, Nc, c) indices of the ``c`` largest of each row of ``sim`` (B, Nc, Nc'): cosines + 1 of the valid cells
+    (>= 0), negative for cells without valid depth (``_target(x, valid, 1.0)``).
 
     Non-negative IEEE floats order as their bits read as integers, and ``topk`` over integers is a third faster than
-    over floats (no NaN to order): the same cells, 2.9 -> 1.9 ms a direction here.
+    over floats (no NaN to order): the same cells, 2.9 -> 1.9 ms a direction here. Negative floats read as negative
+    integers, below every valid cell (in reverse order among themselves: any cell without depth is as useless as
+    another). An offset of 1, not more, keeps the similarities' precision where the shortlist is in bfloat16.
     """
     bits = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}[sim.dtype]
     return sim.view(bits).topk(c, dim=2).indices

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from recon.model.correspondence import _FIXED, _source, _target, _top2, find_correspondences
+from recon.model.correspondence import _FIXED, _shortlist, _source, _target, _top2, find_correspondences
 
 
 def _smooth_features(h: int, w: int, seed: int = 0) -> torch.Tensor:
@@ -73,3 +73,17 @@ def test_the_two_nearest_are_the_exact_two_largest_similarities(n: int) -> None:
     assert torch.equal(got[..., : expected.shape[-1]], expected)
     if n == 1:
         assert torch.equal(got[..., 1], got[..., 0])
+
+
+def test_the_shortlist_is_the_most_similar_cells_with_depth() -> None:
+    """``_shortlist`` over the bits of the similarities offset by 1 picks the cells float cosines rank highest, and
+    never a cell without depth while enough cells have it."""
+    g = torch.Generator().manual_seed(0)
+    src = torch.nn.functional.normalize(torch.randn(1, 40, 8, generator=g), dim=-1)
+    dst = torch.nn.functional.normalize(torch.randn(1, 64, 8, generator=g), dim=-1)
+    valid = torch.rand(1, 64, generator=g) > 0.3
+    cosine = src @ dst.transpose(1, 2)
+    expected = (cosine - 4.0 * (~valid[:, None, :]).float()).topk(8, dim=2).indices
+    got = _shortlist(_source(src) @ _target(dst, valid, 1.0).transpose(1, 2), 8)
+    assert torch.equal(got.sort(-1).values, expected.sort(-1).values)
+    assert bool(valid[0][got].all())
