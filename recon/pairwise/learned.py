@@ -47,13 +47,13 @@ class _CachedFrame:
     """
 
     color: np.ndarray
-    depth: weakref.ref
+    depth: weakref.ref | None  # None: not an array (never taken for the same depth)
     intrinsics: Intrinsics
     prepared: tuple[np.ndarray, np.ndarray, np.ndarray]
     features: torch.Tensor | None = None
 
     def prepares(self, frame: Frame) -> bool:
-        return self.depth() is frame.depth and self.intrinsics == frame.intrinsics
+        return self.depth is not None and self.depth() is frame.depth and self.intrinsics == frame.intrinsics
 
 
 class LearnedRegistration(PairwiseMethodBase):
@@ -250,7 +250,8 @@ class LearnedRegistration(PairwiseMethodBase):
         return entry
 
     def _remember(self, frame: Frame, prepared: tuple, features: torch.Tensor | None = None) -> None:
-        entry = _CachedFrame(frame.color, weakref.ref(frame.depth), frame.intrinsics, prepared, features)
+        depth = weakref.ref(frame.depth) if isinstance(frame.depth, np.ndarray) else None
+        entry = _CachedFrame(frame.color, depth, frame.intrinsics, prepared, features)
         self._frames[id(frame.color)] = entry
         self._frames.move_to_end(id(frame.color))
         while len(self._frames) > self.feature_cache:
