@@ -67,6 +67,10 @@ def test_a_volume_without_colour_casts_the_same_depth(sequence: SyntheticSequenc
         if k != HELD_OUT:
             assert geometry.integrate(sequence.colors[k], sequence.depths[k], sequence.poses[k], sequence.intrinsics)
     pose, frustum = sequence.poses[HELD_OUT], sequence.depths[HELD_OUT]
+    # Open3D grows its ray-range buffer during a cast that needed more, and that cast can miss up to 1% of the
+    # pixels (seen once in CI): both volumes cast once first, so that the compared casts have the buffer they need.
+    for warm_up in (geometry, volume):
+        warm_up.ray_cast(pose, sequence.intrinsics, frustum, 1.0)
     color, depth = geometry.ray_cast(pose, sequence.intrinsics, frustum, 1.0)
     _, coloured_depth = volume.ray_cast(pose, sequence.intrinsics, frustum, 1.0)
     assert depth.any() and not color.any()
