@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import logging
 import sys
@@ -439,5 +440,15 @@ def _cmd_config_dump(args: argparse.Namespace) -> int:
     return 0
 
 
+def entry() -> None:
+    """The console script (and ``python -m recon.cli``): ``main``'s status as the process's exit code."""
+    status = main()
+    # Everything is written by now. Without this, the interpreter's last collections walk every object of
+    # torch's and Open3D's modules (0.7 s of a 9 s run on a short sequence) only to free memory the OS takes
+    # back anyway; at-exit handlers still run.
+    gc.freeze()
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

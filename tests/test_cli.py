@@ -267,9 +267,9 @@ NOISY_RUN = textwrap.dedent(
         return write_report(*args, **kwargs)
 
     recon.pipeline.write_report = noisy_write_report
-    from recon.cli import main
+    from recon.cli import entry
 
-    sys.exit(main(sys.argv[1:]))
+    entry()  # the console script's own way out
     """
 )
 
@@ -321,6 +321,15 @@ def test_run_keeps_open3d_and_library_chatter_off_the_console(tmp_path: Path) ->
     assert verbose.returncode == 0, verbose.stderr
     assert "open3d: Read PLY failed" in verbose.stderr and "another library's warning" in verbose.stderr
     assert (out / "recon.log").read_text().count("Read PLY failed") == 2  # appended by the second invocation
+
+
+def test_the_console_script_exits_with_the_commands_status(tmp_path: Path) -> None:
+    missing = tmp_path / "no-such-recording"
+    done = subprocess.run(
+        [sys.executable, "-m", "recon.cli", "info", str(missing)], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 2
+    assert str(missing) in done.stderr and len(done.stderr.strip().splitlines()) == 1
 
 
 def test_an_untrusted_run_ends_with_one_warning_line(caplog: pytest.LogCaptureFixture, tmp_path: Path) -> None:
