@@ -106,7 +106,10 @@ def render_views(
     if mesh.is_empty:
         return {}
     scene = MeshScene(mesh)
-    return {view.name: render_view(scene, view, frame, size) for view in views}
+    # Views from one direction one after the other: the scene keeps only the last direction's ray hits.
+    by_direction = sorted(views, key=lambda view: (view.elevation_deg, view.azimuth_deg))
+    images = {view.name: render_view(scene, view, frame, size) for view in by_direction}
+    return {view.name: images[view.name] for view in views}
 
 
 def render_view(scene: MeshScene, view: MeshView, frame: ViewFrame, size: tuple[int, int]) -> np.ndarray:
@@ -120,7 +123,8 @@ def render_view(scene: MeshScene, view: MeshView, frame: ViewFrame, size: tuple[
     image_up = np.cross(right, d)
     origins = _ray_origins(scene.frame_points, d, right, image_up, 2 * width, 2 * height)
     rgb = scene.shade(origins, d, view.shading, right, image_up)
-    rgb = rgb.reshape(height, 2, width, 2, 3).mean(axis=(1, 3))  # 2 x 2 supersampling
+    rgb = rgb.reshape(height, 2, width, 2, 3)
+    rgb = 0.25 * (rgb[:, 0, :, 0] + rgb[:, 0, :, 1] + rgb[:, 1, :, 0] + rgb[:, 1, :, 1])  # 2 x 2 supersampling
     return np.clip(np.round(rgb * 255.0), 0, 255).astype(np.uint8)
 
 

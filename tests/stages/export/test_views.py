@@ -73,6 +73,17 @@ def test_back_faces_are_seen_through() -> None:
     assert ((bottom[..., 2] > 150) & (bottom[..., 0] < 60)).mean() > 0.5
 
 
+def test_views_come_in_the_pages_order_each_from_its_own_direction() -> None:
+    """A floor and a wall: every view in VIEWS order, and the grey view shows what the oblique from its
+    direction shows (the same pixels covered), not the other oblique's picture."""
+    wall = quad([[-1, 1, 1], [1, 1, 1], [1, -1, 1], [-1, -1, 1]], (0.1, 0.8, 0.1))  # at z = 1, facing -z
+    images = render_views(merge(floor(), wall), FRAME, size=(80, 60))
+    assert list(images) == [v.name for v in VIEWS]
+    covered = {name: image.sum(axis=2) < 750 for name, image in images.items()}
+    assert (covered["normals"] == covered["oblique-a"]).all()
+    assert (covered["oblique-a"] != covered["oblique-b"]).mean() > 0.05
+
+
 def test_empty_mesh_gives_no_views_and_png_round_trips() -> None:
     assert render_views(Mesh.empty(), FRAME) == {}
     image = np.zeros((10, 20, 3), dtype=np.uint8)
