@@ -15,6 +15,7 @@ The adapted weights are adopted only when the loss fell and the pass rate did no
 from __future__ import annotations
 
 import logging
+import math
 import shutil
 import time
 from collections.abc import Callable
@@ -255,19 +256,25 @@ def _budget(
 ) -> tuple[float, str]:
     """(the stage's budget in seconds, why it does not train ('' when it does)) after ``spent`` seconds.
 
-    It does not train when what is left of the budget buys fewer than ``train.min_steps`` steps of one timed step.
+    It does not train when what is left of the budget buys fewer than ``train.min_steps`` steps of one timed step
+    (the step not timed when nothing is left, its backward pass not when its forward pass alone is too long).
     """
     tcfg = config.train
     start = time.perf_counter()
     floor = frame_floor_seconds(sequence, config.fuse)
     budget = tcfg.budget * len(sequence) * floor
-    step_s = seconds_per_step(model, inputs, (0, min(tcfg.frame_gap, len(sequence) - 1)), mcfg, tcfg)
     min_steps = min(tcfg.min_steps, tcfg.steps)
-    if budget - spent - (time.perf_counter() - start) >= min_steps * step_s:
-        return budget, ""
+    left = budget - spent - (time.perf_counter() - start)
+    step_s = math.inf
+    if left > 0:
+        pair = (0, min(tcfg.frame_gap, len(sequence) - 1))
+        step_s = seconds_per_step(model, inputs, pair, mcfg, tcfg, limit=left / min_steps)
+        if budget - spent - (time.perf_counter() - start) >= min_steps * step_s:
+            return budget, ""
+    steps = f"{min_steps} steps" + (f" of {step_s:.2f} s or more" if np.isfinite(step_s) else "")
     return budget, (
         f"not trained: its budget of {budget:.1f} s (train.budget {tcfg.budget} x {len(sequence)} frames x "
-        f"{1000 * floor:.0f} ms to decode and fuse a frame) buys fewer than {min_steps} steps of {step_s:.2f} s"
+        f"{1000 * floor:.0f} ms to decode and fuse a frame) buys fewer than {steps}"
     )
 
 

@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import copy
+import math
 import time
 
 import numpy as np
@@ -64,15 +65,27 @@ def frame_floor_seconds(sequence: Sequence, fuse: FuseConfig, probes: int = _PRO
 
 
 def seconds_per_step(
-    model: RegistrationModel, inputs: ModelInputs, pair: tuple[int, int], mcfg: ModelConfig, tcfg: TrainConfig
+    model: RegistrationModel,
+    inputs: ModelInputs,
+    pair: tuple[int, int],
+    mcfg: ModelConfig,
+    tcfg: TrainConfig,
+    limit: float = math.inf,
 ) -> float:
     """Seconds of one training step (forward, losses, backward) on ``train.batch_size`` copies of ``pair`` of
-    sequence 0 of ``inputs``, timed on a copy of ``model`` (a training forward moves BatchNorm's statistics)."""
+    sequence 0 of ``inputs``, timed on a copy of ``model`` (a training forward moves BatchNorm's statistics).
+
+    Where the forward pass and the losses alone take longer than ``limit`` seconds, their time (less than the
+    step's) without the backward pass: a caller asking whether a step fits ``limit`` has its answer.
+    """
     probe = copy.deepcopy(model).train()
     batch = inputs.batch([(0, *pair)] * max(tcfg.batch_size, 1), torch.device("cpu"))
     start = time.perf_counter()
     result = probe(*batch, stage="train", generator=torch.Generator().manual_seed(tcfg.seed))
-    render_losses(result, *batch, mcfg).total.backward()
+    loss = render_losses(result, *batch, mcfg).total
+    if time.perf_counter() - start > limit:
+        return time.perf_counter() - start
+    loss.backward()
     return time.perf_counter() - start
 
 

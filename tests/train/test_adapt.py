@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import re
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -12,7 +14,7 @@ from recon.config import Config, FuseConfig, ModelConfig, TrainConfig
 from recon.model import RegistrationModel
 from recon.stages.checkpoints import SHIPPED_WEIGHTS
 from recon.synthetic import SyntheticConfig, render_sequence
-from recon.train.adapt import _initial_model, adoption_problem, overlapping_gap, training_model_config
+from recon.train.adapt import _initial_model, adapt_model, adoption_problem, overlapping_gap, training_model_config
 from recon.train.budget import candidate_gaps, frame_floor_seconds, seconds_per_step
 from recon.train.loop import ModelInputs, PairSampler, train
 from recon.types import Sequence
@@ -47,6 +49,21 @@ def test_timing_a_step_leaves_the_weights_and_gradients_alone() -> None:
     assert seconds > 0
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     assert all(p.grad is None for p in model.parameters())
+
+
+def test_a_budget_too_small_for_any_step_is_not_spent_on_timing_one(tmp_path: Path) -> None:
+    """A budget left at nothing once the frames are timed trains nothing and times no step (its reason gives no
+    step time); one that leaves room for the probe says how long a step took."""
+    sequence = _room(n_frames=10)
+    tiny = replace(Config(), train=TrainConfig(budget=1e-9, steps=1000, min_steps=1000))
+    result = adapt_model(sequence, tiny, tmp_path / "tiny", None)
+    assert result.steps == 0 and not result.adopted
+    assert result.reason.endswith("buys fewer than 1000 steps"), result.reason
+    room = replace(tiny, train=replace(tiny.train, budget=20.0))  # about 2 s: no 1000 steps, room for a probe
+    probed = adapt_model(sequence, room, tmp_path / "room", None)
+    assert probed.steps == 0 and re.search(r"fewer than 1000 steps of \d+\.\d+ s or more$", probed.reason), (
+        probed.reason
+    )
 
 
 def test_the_pair_gap_follows_how_fast_the_view_changes() -> None:
