@@ -25,12 +25,16 @@ class FrameCache:
     """Decoded frames of a sequence by index, the ``capacity`` most recently used kept (LRU).
 
     ``get(i)`` returns None (and records the reason in ``unreadable``) for a frame whose images cannot
-    be decoded, so that one corrupt file is reported rather than fatal. ``decodes`` counts decodes.
+    be decoded, so that one corrupt file is reported rather than fatal. ``decodes`` counts decodes;
+    ``on_decode(index, frame)`` sees each frame decoded (a later stage's ``recon.stages.fuse.HeldFrames``).
     """
 
-    def __init__(self, sequence: Sequence, capacity: int = 32) -> None:
+    def __init__(
+        self, sequence: Sequence, capacity: int = 32, on_decode: Callable[[int, Frame], None] | None = None
+    ) -> None:
         self.sequence = sequence
         self.capacity = max(int(capacity), 1)
+        self.on_decode = on_decode
         self._cache: OrderedDict[int, Frame | None] = OrderedDict()
         self.decodes = 0
         self.unreadable: dict[int, str] = {}
@@ -52,6 +56,8 @@ class FrameCache:
             self.unreadable[index] = str(exc)
             self._errors[index] = exc
             frame = None
+        if frame is not None and self.on_decode is not None:
+            self.on_decode(index, frame)
         self._cache[index] = frame
         if len(self._cache) > self.capacity:
             self._cache.popitem(last=False)

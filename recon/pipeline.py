@@ -41,7 +41,7 @@ from recon.stages import checkpoints, records
 from recon.stages.export.figures import report_pictures
 from recon.stages.export.files import export_results
 from recon.stages.export.report import build_report, write_report
-from recon.stages.fuse import fuse_main_segment
+from recon.stages.fuse import HeldFrames, fuse_main_segment
 from recon.stages.loops import LoopsResult, detect_loops
 from recon.stages.optimize import OptimizeResult, optimize_segments
 from recon.stages.prepare import PreparedSequence, prepare_sequence, sequence_fingerprint
@@ -145,6 +145,7 @@ class _Run:
         self.records: list[StageRecord] = []
         self.results: dict[str, Any] = {}
         self.forcing = False
+        self._held: HeldFrames | None = HeldFrames(config.fuse, config.run.held_frames_mb << 20)
         self._base: PairwiseMethod | None = None
         self._method: RefinedRegistration | None = None
         self.stages = {
@@ -225,7 +226,9 @@ class _Run:
         return lambda done, total: report(name, done, total)
 
     def _frames(self, capacity: int | None = None) -> FrameCache:
-        return FrameCache(self.sequence, capacity if capacity is not None else self.config.run.frame_cache)
+        """The stage's frame cache; each frame it decodes is also held for the fuse stage until that has run."""
+        keep = self._held.keep if self._held is not None else None
+        return FrameCache(self.sequence, capacity if capacity is not None else self.config.run.frame_cache, keep)
 
     # ---------------------------------------------------------------------------------------- train
 
@@ -319,13 +322,15 @@ class _Run:
     def _compute_fuse(self) -> tuple[Mesh, dict[str, Any]]:
         optimized: OptimizeResult = self.get("optimize")
         main = optimized.main_frames
+        held, self._held = self._held, None  # what the fuse stage does not take is let go with it
         return fuse_main_segment(
-            self._frames(capacity=1),  # the fuse stage holds the frames it needs
+            FrameCache(self.sequence, capacity=1),  # the fuse stage holds the frames it needs
             main,
             optimized.frame_poses[main],
             self.sequence.intrinsics,
             self.config.fuse,
             self._stage_progress("fuse"),
+            held,
         )
 
     def _save_fuse(self, result: tuple[Mesh, dict[str, Any]]) -> list[Path]:

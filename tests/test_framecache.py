@@ -39,6 +39,14 @@ def test_each_frame_is_decoded_once_while_it_is_cached() -> None:
     assert cache.decodes == 4
 
 
+def test_on_decode_sees_each_frame_decoded_and_no_cache_hit() -> None:
+    seen: list[tuple[int, float]] = []
+    cache = FrameCache(_sequence(_Loader()), capacity=2, on_decode=lambda i, f: seen.append((i, f.depth[0, 0])))
+    for i in (0, 1, 0, BROKEN, 2, 0):
+        cache.get(i)
+    assert seen == [(0, 0.0), (1, 1.0), (2, 2.0), (0, 0.0)]  # not the hit on 0, not the frame that failed
+
+
 def test_a_frame_that_cannot_be_decoded_is_reported_not_fatal() -> None:
     cache = FrameCache(_sequence(_Loader()))
     assert cache.get(BROKEN) is None

@@ -299,8 +299,7 @@ class KeyframeConfig:
     max_gap: int = 30
     """``motion``: at most this many frames between keyframes."""
     min_depth_pixels: int = 1000
-    """A frame with fewer valid depth pixels (at its own resolution) is never a keyframe; a scheduled keyframe
-    moves to the next frame that has enough."""
+    """A frame with fewer valid depth pixels (own resolution) is no keyframe; a scheduled one moves to the next."""
 
 
 @dataclass
@@ -469,8 +468,7 @@ class ExportConfig:
     rpe_delta: int = 1
     """RPE step in frames for report.json."""
     mcap: bool = False
-    """Also write results.mcap: poses on /tf, trajectories, images, calibration and mesh as Foxglove messages
-    (needs the mcap extra)."""
+    """Also write results.mcap: poses on /tf, trajectories, images, calibration, mesh (Foxglove; the mcap extra)."""
     mcap_image_every: int = 5
     """results.mcap: the colour image (and calibration) of every n-th reconstructed frame."""
 
@@ -483,6 +481,8 @@ class RunConfig:
     """torch threads for the learned model (0 = torch's default); Open3D's odometry and fusion use the other core."""
     frame_cache: int = 32
     """Decoded full-resolution frames kept in memory per stage (about 2 MB each at 640 x 480)."""
+    held_frames_mb: int = 512
+    """MB of frames held at the fuse stage's width from their first decode for it (0: it decodes them again)."""
 
 
 @dataclass

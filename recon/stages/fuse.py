@@ -35,7 +35,15 @@ from recon.odometry import subsample_frame
 from recon.tsdf import TsdfVolume
 from recon.types import Frame, Intrinsics, Mesh
 
-__all__ = ["ProgressCallback", "fuse_frames", "fuse_main_segment", "remove_small_fragments", "triangle_components"]
+__all__ = [
+    "HeldFrames",
+    "ProgressCallback",
+    "fuse_frames",
+    "fuse_main_segment",
+    "fusion_frame",
+    "remove_small_fragments",
+    "triangle_components",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -52,6 +60,40 @@ FrameInput = tuple[np.ndarray, np.ndarray] | Frame
 # ------------------------------------------------------------------------------------------------ fusion
 
 
+class HeldFrames:
+    """Frames as the fuse stage takes them (``fusion_frame``), held from their first decode by an earlier stage so
+    that the fuse stage does not decode them again (a 640 x 480 frame: about 15 ms to decode, 0.54 MB held at 320 x
+    240).
+
+    ``keep`` is a ``FrameCache.on_decode`` hook: it holds each new frame while fewer than ``max_bytes`` are held;
+    ``take`` hands a held frame over and lets it go.
+    """
+
+    def __init__(self, config: FuseConfig, max_bytes: int) -> None:
+        self.config, self.max_bytes, self.nbytes = config, max_bytes, 0
+        self._held: dict[int, Frame] = {}
+
+    def keep(self, index: int, frame: Frame) -> None:
+        if index not in self._held and self.nbytes < self.max_bytes:
+            self._held[index] = held = fusion_frame(frame, self.config)
+            self.nbytes += held.color.nbytes + held.depth.nbytes
+
+    def take(self, index: int) -> Frame | None:
+        held = self._held.pop(index, None)
+        if held is not None:
+            self.nbytes -= held.color.nbytes + held.depth.nbytes
+        return held
+
+
+def fusion_frame(frame: Frame, config: FuseConfig) -> Frame:
+    """``frame`` as the fuse stage integrates it: subsampled to ``config.width`` (``subsample_frame``: its
+    intrinsics those of the pixels taken; 0 or a narrower frame: its own size), depth beyond ``depth_max`` 0."""
+    width = frame.intrinsics.width
+    scale = config.width / width if 0 < config.width < width else 1.0
+    color, depth, intrinsics = subsample_frame(frame, scale, config.depth_max)
+    return replace(frame, color=color, depth=depth, intrinsics=intrinsics)
+
+
 def fuse_main_segment(
     frames: FrameCache,
     frame_indices: np.ndarray,
@@ -59,12 +101,14 @@ def fuse_main_segment(
     intrinsics: Intrinsics,
     config: FuseConfig,
     progress: ProgressCallback | None = None,
+    held: HeldFrames | None = None,
 ) -> tuple[Mesh, dict[str, Any]]:
     """The fuse stage: every ``config.every_kth`` frame of ``frame_indices`` fused at its pose (but those that repeat
     the last fused view, ``config.still_motion``), the mesh in canonical order.
 
     frames: the sequence's frames (a frame that cannot be decoded is fused blank and reported; each is decoded
-    once: the frames within the largest of ``moving_neighbours`` of the one being fused are held here).
+    once: the frames within the largest of ``moving_neighbours`` of the one being fused are held here), each
+    taken as ``fusion_frame`` makes it (from ``held`` where it is there: the same frame, not decoded again).
     frame_indices: (M,) the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its
     stats (frames fused, frames skipped as duplicate views, frames without depth, the share of valid depth left out
     as moving, vertices, triangles, unreadable frames). ReconError for an empty mesh.
@@ -73,12 +117,18 @@ def fuse_main_segment(
     considered = range(0, len(frame_indices), max(config.every_kth, 1))
     chosen = _distinct_views(poses, considered, config.still_motion)
     stats: dict[str, Any] = {"frames": len(chosen), "duplicate_views": len(considered) - len(chosen), "no_depth": 0}
-    blank = (
-        np.zeros((intrinsics.height, intrinsics.width, 3), np.uint8),
-        np.zeros((intrinsics.height, intrinsics.width), np.float32),
-    )
+    size = (intrinsics.height, intrinsics.width)
+    none = fusion_frame(Frame(-1, 0.0, np.zeros((*size, 3), np.uint8), np.zeros(size, np.float32), intrinsics), config)
+    blank = (none.color, none.depth)
+
+    def fetch(index: int) -> Frame | None:
+        frame = held.take(index) if held is not None else None
+        if frame is None and (frame := frames.get(index)) is not None:
+            frame = fusion_frame(frame, config)
+        return frame
+
     valid = moving = 0
-    window = _FrameWindow(frames, frame_indices, max(config.moving_neighbours, default=0))
+    window = _FrameWindow(fetch, frame_indices, max(config.moving_neighbours, default=0))
     fused = np.asarray(chosen)
     view_at = {chosen[k] for k in np.linspace(0, len(chosen) - 1, min(_GHOST_VIEWS, len(chosen))).round().astype(int)}
     views: list[DepthView] = []
@@ -105,8 +155,9 @@ def fuse_main_segment(
 
     # Frames are chosen here, so that skipped frames are never decoded; a voxel seen by the fused frames as often
     # as the threshold asks of every frame considered is seen as often as that.
-    once = replace(config, every_kth=1, weight_threshold=config.weight_threshold * len(chosen) / len(considered))
-    mesh = fuse_frames(decoded(), poses[chosen], intrinsics, once, progress=progress)
+    threshold = config.weight_threshold * len(chosen) / len(considered)
+    once = replace(config, every_kth=1, weight_threshold=threshold, width=0)  # fetch subsampled them
+    mesh = fuse_frames(decoded(), poses[chosen], none.intrinsics, once, progress=progress)
     if mesh.is_empty:
         raise ReconError(
             "fusion produced an empty mesh: check the depth units and fuse.depth_min / fuse.depth_max "
@@ -157,8 +208,8 @@ class _FrameWindow:
     each decoded once: a frame is read when first asked for and dropped when it falls behind the window. An LRU
     would not do: a frame asked for as the +40 neighbour is asked again as +20, +10, +5 and itself, 40 steps on."""
 
-    def __init__(self, frames: FrameCache, frame_indices: np.ndarray, reach: int) -> None:
-        self.frames, self.indices, self.reach = frames, frame_indices, reach
+    def __init__(self, fetch: Callable[[int], Frame | None], frame_indices: np.ndarray, reach: int) -> None:
+        self.fetch, self.indices, self.reach = fetch, frame_indices, reach
         self.held: dict[int, Frame | None] = {}
 
     def advance(self, k: int) -> None:
@@ -167,7 +218,7 @@ class _FrameWindow:
 
     def get(self, p: int) -> Frame | None:
         if p not in self.held:
-            self.held[p] = self.frames.get(int(self.indices[p]))
+            self.held[p] = self.fetch(int(self.indices[p]))
         return self.held[p]
 
 

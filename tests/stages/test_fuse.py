@@ -13,7 +13,7 @@ from recon.evaluate import mesh_accuracy_completeness
 from recon.framecache import FrameCache
 from recon.geometry import backproject, invert_pose, project, transform_points
 from recon.stages import fuse
-from recon.stages.fuse import fuse_frames, fuse_main_segment, remove_small_fragments
+from recon.stages.fuse import HeldFrames, fuse_frames, fuse_main_segment, remove_small_fragments
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, Mesh
 
@@ -275,6 +275,30 @@ def test_the_main_segment_is_fused_with_each_frame_decoded_once(sequence: Synthe
     assert stats["moving_share"] < 0.02  # a static room: almost nothing is seen through
     # ... and what its mesh loses as seen through is 1% of it: the TSDF's bulges behind silhouettes, off the surface.
     assert stats["ghost_vertices"] < 0.02 * stats["vertices"]
+
+
+def test_frames_held_from_an_earlier_decode_are_not_decoded_again(sequence: SyntheticSequence) -> None:
+    """An earlier stage's decodes hold the frames at the fuse width until the byte budget is used (here 20 of
+    30): the fuse stage decodes only the other 10, and its mesh is the one it makes decoding all 30."""
+    config = dataclasses.replace(CONFIG, width=160)
+    n, frame_bytes = len(sequence.poses), 160 * 120 * (3 + 4)
+    held = HeldFrames(config, max_bytes=20 * frame_bytes)
+    earlier = FrameCache(sequence.to_sequence(), capacity=1, on_decode=held.keep)
+    for i in range(n):
+        earlier.get(i)
+    assert held.nbytes == 20 * frame_bytes
+    kept = held.take(3)
+    assert kept is not None and kept.depth.shape == (120, 160) and kept.intrinsics.width == 160
+    held.keep(3, kept)  # what fuse_main_segment will take
+    frames = FrameCache(sequence.to_sequence(), capacity=1)
+    mesh, _ = fuse_main_segment(frames, np.arange(n), sequence.poses, sequence.intrinsics, config, held=held)
+    assert frames.decodes == n - 20 and held.nbytes == 0
+    fresh = FrameCache(sequence.to_sequence(), capacity=1)
+    decoded, _ = fuse_main_segment(fresh, np.arange(n), sequence.poses, sequence.intrinsics, config)
+    assert fresh.decodes == n and len(mesh.triangles) > 1000
+    np.testing.assert_array_equal(mesh.vertices, decoded.vertices)
+    np.testing.assert_array_equal(mesh.triangles, decoded.triangles)
+    np.testing.assert_array_equal(mesh.colors, decoded.colors)
 
 
 def test_ghosts_the_pixel_mask_misses_are_cut_from_the_mesh(monkeypatch: pytest.MonkeyPatch) -> None:
