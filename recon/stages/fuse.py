@@ -128,7 +128,9 @@ def fuse_main_segment(
         return frame
 
     valid = moving = 0
-    window = _FrameWindow(fetch, frame_indices, max(config.moving_neighbours, default=0))
+    # A neighbour moves to the nearest fused position, at most every_kth beyond its distance (never two skipped).
+    reach = max(config.moving_neighbours, default=0) + max(config.every_kth, 1)
+    window = _FrameWindow(fetch, frame_indices, reach)
     fused = np.asarray(chosen)
     view_at = {chosen[k] for k in np.linspace(0, len(chosen) - 1, min(_GHOST_VIEWS, len(chosen))).round().astype(int)}
     views: list[DepthView] = []

@@ -330,15 +330,17 @@ def test_a_camera_that_hardly_moves_is_fused_every_other_frame() -> None:
     steps = [invert_pose(a) @ b for a, b in zip(slow.poses[:-1], slow.poses[1:], strict=True)]
     assert max(np.linalg.norm(T[:3, 3]) for T in steps) < 0.005  # two steps stay within the 1 cm
 
-    def fused(still_motion: float) -> tuple[Mesh, dict, int]:
+    def fused(still_motion: float, neighbours: tuple[int, ...] = (5, 10, 20, 40)) -> tuple[Mesh, dict, int]:
         frames = FrameCache(slow.to_sequence(), capacity=1)
-        config = dataclasses.replace(CONFIG, still_motion=still_motion)
+        config = dataclasses.replace(CONFIG, still_motion=still_motion, moving_neighbours=list(neighbours))
         mesh, stats = fuse_main_segment(frames, np.arange(n), slow.poses, slow.intrinsics, config)
         return mesh, stats, frames.decodes
 
     mesh, stats, decodes = fused(0.01)
     every, every_stats, every_decodes = fused(0.0)
     assert (stats["frames"], stats["duplicate_views"], decodes) == (n // 2, n // 2, n // 2)
+    # The farthest neighbour (3) of a fused frame is a skipped one: the fused one beyond it is read, and only once.
+    assert fused(0.01, (2, 3))[2] == n // 2
     assert (every_stats["frames"], every_stats["duplicate_views"], every_decodes) == (n, 0, n)
     same = mesh_accuracy_completeness(mesh.vertices, every.vertices, VOXEL)
     assert same["precision"] > 0.97 and same["recall"] > 0.97, same
