@@ -118,8 +118,8 @@ def fuse_main_segment(
     chosen = _distinct_views(poses, considered, config.still_motion)
     stats: dict[str, Any] = {"frames": len(chosen), "duplicate_views": len(considered) - len(chosen), "no_depth": 0}
     size = (intrinsics.height, intrinsics.width)
-    none = fusion_frame(Frame(-1, 0.0, np.zeros((*size, 3), np.uint8), np.zeros(size, np.float32), intrinsics), config)
-    blank = (none.color, none.depth)
+    empty = Frame(-1, 0.0, np.zeros((*size, 3), np.uint8), np.zeros(size, np.float32), intrinsics)
+    blank = fusion_frame(empty, config)  # what an unreadable frame is fused as
 
     def fetch(index: int) -> Frame | None:
         frame = held.take(index) if held is not None else None
@@ -159,7 +159,7 @@ def fuse_main_segment(
     # as the threshold asks of every frame considered is seen as often as that.
     threshold = config.weight_threshold * len(chosen) / len(considered)
     once = replace(config, every_kth=1, weight_threshold=threshold, width=0)  # fetch subsampled them
-    mesh = fuse_frames(decoded(), poses[chosen], none.intrinsics, once, progress=progress)
+    mesh = fuse_frames(decoded(), poses[chosen], blank.intrinsics, once, progress=progress)
     if mesh.is_empty:
         raise ReconError(
             "fusion produced an empty mesh: check the depth units and fuse.depth_min / fuse.depth_max "

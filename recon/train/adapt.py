@@ -271,7 +271,7 @@ def _budget(
         step_s = seconds_per_step(model, inputs, pair, mcfg, tcfg, limit=left / min_steps)
         if budget - spent - (time.perf_counter() - start) >= min_steps * step_s:
             return budget, ""
-    steps = f"{min_steps} steps" + (f" of {step_s:.2f} s or more" if np.isfinite(step_s) else "")
+    steps = f"{min_steps} steps" + (f" of {step_s:.2f} s or more" if math.isfinite(step_s) else "")
     return budget, (
         f"not trained: its budget of {budget:.1f} s (train.budget {tcfg.budget} x {len(sequence)} frames x "
         f"{1000 * floor:.0f} ms to decode and fuse a frame) buys fewer than {steps}"
