@@ -74,7 +74,10 @@ def test_a_volume_without_colour_casts_the_same_depth(sequence: SyntheticSequenc
     color, depth = geometry.ray_cast(pose, sequence.intrinsics, frustum, 1.0)
     _, coloured_depth = volume.ray_cast(pose, sequence.intrinsics, frustum, 1.0)
     assert depth.any() and not color.any()
-    np.testing.assert_array_equal(depth, coloured_depth)
+    # Open3D estimates each 8 x 8 tile's ray range anew in every cast: now and then one tile's rays start a step
+    # apart and meet the surface up to a voxel (1 cm) apart (64 pixels once in CI), so not every pixel is equal.
+    assert (depth == coloured_depth).mean() > 0.99
+    np.testing.assert_allclose(depth, coloured_depth, rtol=0, atol=0.01)
     mesh, coloured_mesh = geometry.extract_mesh(1.0).canonical(), volume.extract_mesh(1.0).canonical()
     np.testing.assert_array_equal(mesh.vertices, coloured_mesh.vertices)
     assert not mesh.colors.any() and coloured_mesh.colors.any()
