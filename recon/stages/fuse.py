@@ -111,7 +111,7 @@ def fuse_main_segment(
     taken as ``fusion_frame`` makes it (from ``held`` where it is there: the same frame, not decoded again).
     frame_indices: (M,) the main segment's frames; poses: (M, 4, 4) their ``T_world_cam``. Returns the mesh and its
     stats (frames fused, frames skipped as duplicate views, frames without depth, the share of valid depth left out
-    as moving, vertices, triangles, unreadable frames). ReconError for an empty mesh.
+    as moving, vertices, triangles, unreadable frames, frames decoded here). ReconError for an empty mesh.
     """
     frame_indices, poses = np.asarray(frame_indices), np.asarray(poses)
     considered = range(0, len(frame_indices), max(config.every_kth, 1))
@@ -173,6 +173,7 @@ def fuse_main_segment(
     stats.update(vertices=len(mesh.vertices), triangles=len(mesh.triangles), moving_share=moving / max(valid, 1))
     stats["ghost_vertices"] = int(ghosts.sum()) if ghosts is not None else 0
     stats["unreadable"] = {str(f): reason for f, reason in sorted(frames.unreadable.items())}  # fused blank
+    stats["decoded"] = frames.decodes  # the others were held
     return mesh, stats
 
 

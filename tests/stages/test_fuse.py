@@ -291,8 +291,8 @@ def test_frames_held_from_an_earlier_decode_are_not_decoded_again(sequence: Synt
     assert kept is not None and kept.depth.shape == (120, 160) and kept.intrinsics.width == 160
     held.keep(3, kept)  # what fuse_main_segment will take
     frames = FrameCache(sequence.to_sequence(), capacity=1)
-    mesh, _ = fuse_main_segment(frames, np.arange(n), sequence.poses, sequence.intrinsics, config, held=held)
-    assert frames.decodes == n - 20 and held.nbytes == 0
+    mesh, stats = fuse_main_segment(frames, np.arange(n), sequence.poses, sequence.intrinsics, config, held=held)
+    assert frames.decodes == stats["decoded"] == n - 20 and held.nbytes == 0
     fresh = FrameCache(sequence.to_sequence(), capacity=1)
     decoded, _ = fuse_main_segment(fresh, np.arange(n), sequence.poses, sequence.intrinsics, config)
     assert fresh.decodes == n and len(mesh.triangles) > 1000
