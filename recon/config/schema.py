@@ -482,7 +482,7 @@ class RunConfig:
     frame_cache: int = 32
     """Decoded full-resolution frames kept in memory per stage (about 2 MB each at 640 x 480)."""
     held_frames_mb: int = 512
-    """MB of frames held at the fuse stage's width from their first decode for it (0: it decodes them again)."""
+    """MiB of frames held at the fuse stage's width from their first decode for it (0: it decodes them again)."""
 
 
 @dataclass

@@ -62,7 +62,7 @@ FrameInput = tuple[np.ndarray, np.ndarray] | Frame
 
 class HeldFrames:
     """Frames as the fuse stage takes them (``fusion_frame``), held from their first decode by an earlier stage so
-    that the fuse stage does not decode them again (a 640 x 480 frame: about 15 ms to decode, 0.54 MB held at 320 x
+    that the fuse stage does not decode them again (a 640 x 480 frame: about 15 ms to decode, 0.51 MiB held at 320 x
     240).
 
     ``keep`` is a ``FrameCache.on_decode`` hook: it holds each new frame while fewer than ``max_bytes`` are held;
