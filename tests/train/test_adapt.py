@@ -59,7 +59,7 @@ def test_a_budget_too_small_for_any_step_is_not_spent_on_timing_one(tmp_path: Pa
     result = adapt_model(sequence, tiny, tmp_path / "tiny", None)
     assert result.steps == 0 and not result.adopted
     assert result.reason.endswith("buys fewer than 1000 steps"), result.reason
-    room = replace(tiny, train=replace(tiny.train, budget=20.0))  # about 2 s: no 1000 steps, room for a probe
+    room = replace(tiny, train=replace(tiny.train, budget=200.0))  # about 20 s: no 1000 steps, room for a probe
     probed = adapt_model(sequence, room, tmp_path / "room", None)
     assert probed.steps == 0 and re.search(r"fewer than 1000 steps of \d+\.\d+ s or more$", probed.reason), (
         probed.reason
