@@ -305,7 +305,7 @@ def _integrate_stream(
 ) -> tuple[int, int]:
     """Integrate every ``every_kth`` frame; returns (frames integrated, frames skipped for lack of depth)."""
     total = len(range(0, len(poses), config.every_kth))
-    scale = config.width / intrinsics.width if 0 < config.width < intrinsics.width else 1.0
+    subsample = 0 < config.width < intrinsics.width
     seen = integrated = skipped = 0
     for index, frame in enumerate(frames):
         seen = index + 1
@@ -315,8 +315,9 @@ def _integrate_stream(
             continue
         color, depth = _frame_arrays(frame, intrinsics, index)
         intr = intrinsics
-        if scale != 1.0:
-            color, depth, intr = subsample_frame(Frame(index, 0.0, color, depth, intrinsics), scale, config.depth_max)
+        if subsample:
+            taken = fusion_frame(Frame(index, 0.0, color, depth, intrinsics), config)
+            color, depth, intr = taken.color, taken.depth, taken.intrinsics
         if volume.integrate(color, depth, poses[index], intr):
             integrated += 1
         else:

@@ -83,8 +83,8 @@ def seconds_per_step(
     start = time.perf_counter()
     result = probe(*batch, stage="train", generator=torch.Generator().manual_seed(tcfg.seed))
     loss = render_losses(result, *batch, mcfg).total
-    if time.perf_counter() - start > limit:
-        return time.perf_counter() - start
+    if (forward := time.perf_counter() - start) > limit:
+        return forward
     loss.backward()
     return time.perf_counter() - start
 
