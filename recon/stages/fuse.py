@@ -86,11 +86,13 @@ class HeldFrames:
 
 
 def fusion_frame(frame: Frame, config: FuseConfig) -> Frame:
-    """``frame`` as the fuse stage integrates it: subsampled to ``config.width`` (``subsample_frame``: its
-    intrinsics those of the pixels taken; 0 or a narrower frame: its own size), depth beyond ``depth_max`` 0."""
+    """``frame`` as the fuse stage takes it: subsampled to ``config.width`` (``subsample_frame``: its intrinsics
+    those of the pixels taken; 0 or a narrower frame: its own size). Depth beyond ``depth_max`` is kept: the volume
+    does not integrate it, but the moving-pixel test needs it (a person in front of a far wall is seen through
+    only where the wall's depth is there)."""
     width = frame.intrinsics.width
     scale = config.width / width if 0 < config.width < width else 1.0
-    color, depth, intrinsics = subsample_frame(frame, scale, config.depth_max)
+    color, depth, intrinsics = subsample_frame(frame, scale, np.inf)
     return replace(frame, color=color, depth=depth, intrinsics=intrinsics)
 
 

@@ -13,7 +13,7 @@ from recon.evaluate import mesh_accuracy_completeness
 from recon.framecache import FrameCache
 from recon.geometry import backproject, invert_pose, project, transform_points
 from recon.stages import fuse
-from recon.stages.fuse import HeldFrames, fuse_frames, fuse_main_segment, remove_small_fragments
+from recon.stages.fuse import HeldFrames, fuse_frames, fuse_main_segment, fusion_frame, remove_small_fragments
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
 from recon.types import Frame, Mesh
 
@@ -299,6 +299,16 @@ def test_frames_held_from_an_earlier_decode_are_not_decoded_again(sequence: Synt
     np.testing.assert_array_equal(mesh.vertices, decoded.vertices)
     np.testing.assert_array_equal(mesh.triangles, decoded.triangles)
     np.testing.assert_array_equal(mesh.colors, decoded.colors)
+
+
+def test_fusion_frames_keep_the_depth_the_volume_leaves_out(sequence: SyntheticSequence) -> None:
+    """Depth beyond fuse.depth_max is not integrated, but the moving-pixel test reads it: a person in front of a far
+    wall is seen through only where the wall's depth is still there (the 640 x 480 crowd lost half its mask)."""
+    frame = sequence.to_sequence()[0]
+    assert (frame.depth > 1.0).any()
+    taken = fusion_frame(frame, dataclasses.replace(CONFIG, width=160, depth_max=1.0))
+    assert taken.depth.shape == (120, 160) and taken.intrinsics.width == 160
+    np.testing.assert_array_equal(taken.depth, frame.depth[1::2, 1::2])  # every other pixel, nothing cut
 
 
 def test_ghosts_the_pixel_mask_misses_are_cut_from_the_mesh(monkeypatch: pytest.MonkeyPatch) -> None:
