@@ -1,14 +1,14 @@
-"""Robustness benchmark: recon run on subsampled shared sequences and on stressed synthetic rooms.
+"""Robustness benchmark: recon run on subsampled and rolled shared sequences and on stressed synthetic rooms.
 
-The shared real sequences at full rate and subsampled (keyframe-only recordings of the same scenes), the synthetic
-room without and with moving objects and at fast rotation; ATE against the full-rate run, mesh F-score, and the
-trust verdict.
+The shared real sequences at full rate and subsampled (keyframe-only recordings of the same scenes), each also
+rolled (the camera swinging about its optical axis), the synthetic room without and with moving objects and at
+fast rotation; ATE against the full-rate run, mesh F-score, and the trust verdict.
 
 Each run is one child process, ``python -m recon.cli run SEQ --out DIR [--set input.step=N] [--set ...]``, in the
 default configuration unless ``--set`` names a variant. Glue only: ATE from ``recon.evaluate``, mesh metrics from
 ``recon.evaluate.mesh``, the trust verdict from report.json's ``trust`` section (or, where the report has none,
-``recon.stages.export.trust.assess_trust`` of the report), the synthetic sets from ``recon.synthetic``, the real
-sets' mesh reference from ``pipelines/reconstruct/gt_poses.py`` (fusion at the ground-truth poses).
+``recon.stages.export.trust.assess_trust`` of the report), the synthetic and rolled sets from ``recon.synthetic``,
+the real sets' mesh reference from ``pipelines/reconstruct/gt_poses.py`` (fusion at the ground-truth poses).
 
     python pipelines/robustness/run.py --out /work/bench/robustness --quick
 
@@ -31,15 +31,24 @@ from typing import Any
 
 import numpy as np
 
-from recon.config import ModelConfig
+from recon.config import InputConfig, ModelConfig
 from recon.evaluate import ate, mesh_accuracy_completeness, view_alignment
 from recon.io import open_sequence
+from recon.io.convert import convert_sequence
 from recon.io.formats.atomic import atomic_write_text
 from recon.io.formats.mesh import read_mesh
 from recon.io.formats.trajectory import read_trajectory
 from recon.model.precision import cpu_summary, precision_report
 from recon.stages.export.trust import assess_trust
-from recon.synthetic import SyntheticConfig, render_sequence, sample_surface, write_synthetic
+from recon.stages.prepare import apply_color_registration
+from recon.synthetic import (
+    SyntheticConfig,
+    render_sequence,
+    roll_schedule,
+    rolled_sequence,
+    sample_surface,
+    write_synthetic,
+)
 from recon.types import Trajectory
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -75,6 +84,12 @@ REAL: dict[str, str] = {
 }
 """Real dataset name -> folder under the data root; each runs at full rate and subsampled."""
 
+ROLLED: dict[str, str] = {f"{name}-rolled": name for name in REAL}
+"""Rolled dataset name -> the real one it is made from (into OUT/data/<name>, colour registered to depth first,
+every frame rolled by ``roll_schedule``: +-60 degrees, a swing every 120 frames, up to 3.1 degrees a frame);
+runs at full rate and subsampled, like the real sets."""
+ROLL_SCHEDULE = {"amplitude_deg": 60.0, "period_frames": 120.0}
+
 SYNTHETIC: dict[str, SyntheticConfig] = {
     "synthetic": SYNTHETIC_CONFIG,
     "synthetic-moving": replace(SYNTHETIC_CONFIG, moving_objects=2),
@@ -87,11 +102,16 @@ people and three boxes, one after another, always one or more in view (13% of th
 ``synthetic-fast-rotation``: the view pans 3 deg per frame more (3.8-4.5 deg between frames in all, against
 0.7-1.5)."""
 
-BASELINE = {"synthetic-moving": "synthetic", "synthetic-crowd": "synthetic", "synthetic-fast-rotation": "synthetic"}
+BASELINE = {
+    "synthetic-moving": "synthetic",
+    "synthetic-crowd": "synthetic",
+    "synthetic-fast-rotation": "synthetic",
+    **ROLLED,
+}
 """Dataset -> the dataset whose full-rate ATE its ratio is taken to (default: itself)."""
 
-DATASETS = [*REAL, *SYNTHETIC]
-QUICK_SKIP = ("7scenes-redkitchen",)
+DATASETS = [*REAL, *ROLLED, *SYNTHETIC]
+QUICK_SKIP = ("7scenes-redkitchen", "7scenes-redkitchen-rolled")
 DEFAULT_STEPS = (5, 10, 20)
 MIN_FRAMES = 3
 """A subsampling that leaves fewer frames than this is skipped."""
@@ -202,19 +222,34 @@ def row_label(r: Row) -> str:
 
 
 def _sequence_folder(dataset: str, data: Path, out: Path) -> Path:
-    """The dataset's sequence folder; a synthetic one is rendered first unless already there for this config."""
+    """The dataset's sequence folder; a synthetic or rolled one is written first unless already there as asked."""
     if dataset in REAL:
         return (data / REAL[dataset]).resolve()
-    folder = out / "data" / dataset
-    stamp = folder / "synthetic_config.json"
+    folder = out / "data" / dataset.replace("/", "__")
+    if dataset in ROLLED:
+        source = (data / REAL[ROLLED[dataset]]).resolve()
+        made = {"source": str(source), **ROLL_SCHEDULE}
+        return _written(folder, "rolled.json", made, lambda: _write_rolled(source, folder))
     config = SYNTHETIC[dataset]
-    wanted = json.dumps(asdict(config), default=str, sort_keys=True)
-    if not (folder / "surface.ply").is_file() or not stamp.is_file() or stamp.read_text() != wanted:
+    return _written(folder, "synthetic_config.json", asdict(config), lambda: write_synthetic(folder, config))
+
+
+def _written(folder: Path, stamp_name: str, made: dict[str, Any], write: Any) -> Path:
+    """``folder``, written by ``write()`` unless its stamp file already records ``made`` (then kept as it is)."""
+    stamp = folder / stamp_name
+    wanted = json.dumps(made, default=str, sort_keys=True)
+    if not stamp.is_file() or stamp.read_text() != wanted:
         if folder.exists():
             shutil.rmtree(folder)
-        write_synthetic(folder, config)
+        write()
         atomic_write_text(stamp, wanted)
     return folder
+
+
+def _write_rolled(source: Path, folder: Path) -> None:
+    """``source`` with its colour registered to depth as ``recon run`` would, every frame rolled, as a TUM folder."""
+    sequence, _ = apply_color_registration(open_sequence(source), InputConfig())
+    convert_sequence(rolled_sequence(sequence, roll_schedule(len(sequence), **ROLL_SCHEDULE)), folder, "tum")
 
 
 def _references(dataset: str, sequence: Path, out: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -444,9 +479,10 @@ def main(argv: list[str] | None = None) -> int:
         "git_head": git_head(),
         "load_average_start": os.getloadavg(),
         "synthetic": {d: asdict(SYNTHETIC[d]) for d in datasets if d in SYNTHETIC},
+        "rolled": {d: {"source": ROLLED[d], **ROLL_SCHEDULE} for d in datasets if d in ROLLED},
     }
     folders = {d: _sequence_folder(d, args.data, out) for d in datasets}
-    plan = plan_runs({d: len(open_sequence(folders[d])) for d in datasets}, args.steps, set(REAL))
+    plan = plan_runs({d: len(open_sequence(folders[d])) for d in datasets}, args.steps, {*REAL, *ROLLED})
     rows: list[Row] = []
     references: dict[str, dict[str, np.ndarray]] = {}
     try:

@@ -1,7 +1,8 @@
 """Synthetic RGB-D sequences with exact ground truth: a textured room seen by a looping camera, optionally with
 people and boxes walking through it. The room and its ray casting are in ``scene``, the procedural textures in
 ``texture``, the moving objects (shapes and paths) in ``moving``, the sequence (settings, camera path, depth noise,
-rendering, surface samples, writing as a TUM folder) in ``render``. The names callers use are re-exported here.
+rendering, surface samples, writing as a TUM folder) in ``render``; stress versions of real recordings (a fast
+camera roll) in ``stress``. The names callers use are re-exported here.
 """
 
 from recon.synthetic.moving import MovingObject, make_moving_objects
@@ -15,6 +16,7 @@ from recon.synthetic.render import (
     write_synthetic,
 )
 from recon.synthetic.scene import ROOM_SIZE, SyntheticScene, make_scene
+from recon.synthetic.stress import roll_schedule, rolled_sequence
 
 __all__ = [
     "DEFAULT_INTRINSICS",
@@ -27,6 +29,8 @@ __all__ = [
     "make_moving_objects",
     "make_scene",
     "render_sequence",
+    "roll_schedule",
+    "rolled_sequence",
     "sample_surface",
     "write_synthetic",
 ]

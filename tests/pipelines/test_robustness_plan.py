@@ -82,3 +82,29 @@ def test_set_needs_a_variant_name(rb) -> None:
     args = rb.parse_args(["--out", "x", "--set", "train.steps=0", "--variant", "no-train", "--steps", "5,10"])
     assert args.variant == "no-train" and args.steps == (5, 10) and args.overrides == ["train.steps=0"]
     assert rb.parse_args(["--out", "x"]).variant == "default"
+
+
+def test_a_rolled_set_is_subsampled_and_measured_against_its_upright_recording(rb) -> None:
+    rolled = "7scenes-redkitchen-rolled"
+    assert rolled in rb.DATASETS and rolled in rb.QUICK_SKIP
+    plan = rb.plan_runs({rolled: 1000}, (5,), {*rb.REAL, *rb.ROLLED})
+    assert [(p.step, p.frames) for p in plan] == [(1, 1000), (5, 200)]
+    rows = [_row(rb, "7scenes-redkitchen", 1, 2.5, True), _row(rb, rolled, 1, 10.0, True)]
+    rb.set_ratios(rows)
+    assert rows[1].baseline == "7scenes-redkitchen" and rows[1].ate_ratio == pytest.approx(4.0)
+    assert rb.trust_findings(rows)["missed"] == [f"{rolled} step 1"]
+
+
+def test_a_written_set_is_kept_while_its_stamp_matches_and_rewritten_when_not(rb, tmp_path) -> None:
+    folder, writes = tmp_path / "set", []
+
+    def write() -> None:
+        folder.mkdir()
+        (folder / "frame").write_text(str(len(writes)))
+        writes.append(1)
+
+    assert rb._written(folder, "made.json", {"angle": 60}, write) == folder
+    rb._written(folder, "made.json", {"angle": 60}, write)
+    assert len(writes) == 1
+    rb._written(folder, "made.json", {"angle": 30}, write)
+    assert len(writes) == 2 and (folder / "frame").read_text() == "1"
