@@ -134,9 +134,8 @@ class LearnedRegistration(PairwiseMethodBase):
         """Register each (frame_a, frame_b), ``batch_size`` pairs per forward pass; never raises per pair.
 
         priors: per pair a rough ``T_a_b`` or None (a caller's estimate). Where one is turned about b's optical axis
-        by ``PRIOR_ROLL_MIN_DEG`` or more and the pose found is doubtful (below ``model.roll_search_below``), b is
-        registered turned upright by it too (``upright_turn_deg``), kept where that is sure and more confident, before
-        any blind roll search: a fast-rolling camera's loop candidates need one more encoding, not four.
+        by ``PRIOR_ROLL_MIN_DEG`` or more, b is also registered turned upright by it (``upright_turn_deg``) and kept
+        where that is sure and more confident: a fast-rolling camera's loop candidates need no blind roll search.
         """
         hints = [upright_turn_deg(p) if p is not None else 0.0 for p in (priors or [None] * len(pairs))]
         results: list[PairResult | None] = [None] * len(pairs)
@@ -185,9 +184,8 @@ class LearnedRegistration(PairwiseMethodBase):
     def _run(
         self, views_a: list[tuple[Frame, tuple]], views_b: list[tuple[Frame, tuple]], turns: list[float]
     ) -> list[PairResult]:
-        """Register each b to its a: (frame, its resized arrays) per view, features from the cache; a doubtful pose
-        tried again with b turned by ``turns`` (degrees, per pair) where that reaches ``PRIOR_ROLL_MIN_DEG``, then
-        the roll search where it is still unsure."""
+        """Register each b to its a: (frame, its resized arrays) per view, features from the cache; where ``turns``
+        (degrees, per pair) reaches ``PRIOR_ROLL_MIN_DEG``, b turned by it too; then the roll search if unsure."""
         _, depth_a, K_a = to_batch(*zip(*(p for _, p in views_a), strict=True), device=self.device)
         _, depth_b, K_b = to_batch(*zip(*(p for _, p in views_b), strict=True), device=self.device)
         feats = self._features([*views_a, *views_b])
@@ -195,28 +193,27 @@ class LearnedRegistration(PairwiseMethodBase):
         generator = torch.Generator().manual_seed(self.config.seed)
         B = len(views_a)
         out = self.model.align(feats[:B], depth_a, K_a, feats[B:], depth_b, K_b, stage="test", generator=generator)
-        results = []
+        results = [self._result(out, i) for i in range(B)]
         for i, turn in enumerate(turns):
-            result = self._result(out, i)
-            if abs(turn) >= PRIOR_ROLL_MIN_DEG and self._doubtful(result):
-                result = self._surer(result, self._turned(feats[i], depth_a[i], K_a[i], views_b[i][1], turn))
-            if self._unsure(result):
-                result = self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1])
-            results.append(result)
-        return results
-
-    def _doubtful(self, result: PairResult) -> bool:
-        """``result`` failed or its confidence is below ``model.roll_search_below``."""
-        return not result.success or result.confidence < self.config.roll_search_below
+            if abs(turn) >= PRIOR_ROLL_MIN_DEG:
+                results[i] = self._surer(results[i], self._turned(feats[i], depth_a[i], K_a[i], views_b[i][1], turn))
+        return [
+            self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1]) if self._unsure(result) else result
+            for i, result in enumerate(results)
+        ]
 
     def _unsure(self, result: PairResult) -> bool:
         """Whether the roll search should try: it is on (``roll_search``, ``model.roll_search_test``) and ``result``
-        is doubtful (``_doubtful``). Chosen on the training frames (RedKitchen
+        failed or its confidence is below ``model.roll_search_below``. Chosen on the training frames (RedKitchen
         0-799, SUN3D fragment 1, pairs 20-60 apart, upright and rolled by up to 60 degrees): below 0.1-0.3 the
         search finds every rolled pair it finds at all, and it then runs on 1.5% of the upright held-out pairs (a
         third of the training frames' wide ones, most of them wrong at any roll). On the same frames the angles
         -45, -20, 20, 45 found more rolled pairs than -40, 40 or -60, -30, 30, 60 (``pipelines/pairwise``)."""
-        return self.roll_search and bool(self.config.roll_search_test) and self._doubtful(result)
+        return (
+            self.roll_search
+            and bool(self.config.roll_search_test)
+            and (not result.success or result.confidence < self.config.roll_search_below)
+        )
 
     def _roll_search(
         self, first: PairResult, feat_a: torch.Tensor, depth_a: torch.Tensor, K_a: torch.Tensor, view_b: tuple

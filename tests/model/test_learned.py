@@ -186,9 +186,8 @@ def test_an_unsure_rolled_pose_never_replaces_the_first(frames: list[Frame]) -> 
 
 
 def test_a_prior_turned_about_the_optical_axis_turns_view_b_upright_first(frames: list[Frame]) -> None:
-    """A caller's rough pose (a loop candidate's estimate) says how far b is rolled: a doubtful pair has b registered
-    turned upright by it, once, with no blind search; a prior turned by less than ``PRIOR_ROLL_MIN_DEG``, or one with
-    a pair already sure, changes nothing."""
+    """A caller's rough pose (a loop candidate's estimate) says how far b is rolled: b is registered turned upright
+    by it, once, with no blind search; a prior turned by less than ``PRIOR_ROLL_MIN_DEG`` changes nothing."""
     a, b = frames[0], roll_frame(frames[1], 100.0)  # beyond the search's reach
     truth = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
     assert learned.upright_turn_deg(truth) == pytest.approx(-100.0, abs=3.0)
@@ -205,8 +204,3 @@ def test_a_prior_turned_about_the_optical_axis_turns_view_b_upright_first(frames
     nearly_upright = truth @ roll_pose(-95.0)  # the prior now turned by 5 degrees only
     again = method.register_many([(a, b)], priors=[nearly_upright])[0]
     assert sum(encoded) == 3 and np.array_equal(again.T_a_b, plain.T_a_b)
-    # A pose already sure is not tried again, however far the prior is turned.
-    upright = method.register_many([(a, frames[1])])[0]
-    assert upright.confidence >= method.config.roll_search_below and sum(encoded) == 4  # frames[1] itself
-    sure = method.register_many([(a, frames[1])], priors=[truth @ roll_pose(-60.0)])[0]
-    assert sum(encoded) == 4 and np.array_equal(sure.T_a_b, upright.T_a_b)
