@@ -36,9 +36,8 @@ class PairwiseMethod(Protocol):
 
     ``register`` returns a ``PairResult`` with ``T_a_b`` (points of camera b into camera a) and its
     own wall-clock ``seconds``; on bad input it returns ``PairResult.failed(reason)`` and never raises
-    or returns NaN. Methods may also define ``register_many(pairs)`` (e.g. to batch on a GPU), and with
-    ``takes_priors = True`` ``register_many(pairs, priors=...)``; call it through
-    ``recon.pairwise.register_many``, which falls back to a loop.
+    or returns NaN. Methods may also define ``register_many(pairs)`` (e.g. to batch on a GPU);
+    call it through ``recon.pairwise.register_many``, which falls back to a loop.
     """
 
     name: str
@@ -69,18 +68,10 @@ class PairwiseMethodBase(ABC):
         """The method itself; ``seconds`` is filled in by ``register``."""
 
 
-def register_many(
-    method: PairwiseMethod, pairs: list[tuple[Frame, Frame]], priors: list[np.ndarray | None] | None = None
-) -> list[PairResult]:
-    """Register each (frame_a, frame_b) pair with ``method``, batched where the method supports it.
-
-    priors: per pair a rough ``T_a_b`` (4, 4) or None, such as a caller's current estimate, for a method that takes
-    them (``takes_priors``: the learned method turns view b by the prior's roll); a prior is never taken as a pose.
-    """
+def register_many(method: PairwiseMethod, pairs: list[tuple[Frame, Frame]]) -> list[PairResult]:
+    """Register each (frame_a, frame_b) pair with ``method``, batched where the method supports it."""
     many = getattr(method, "register_many", None)
     if callable(many):
-        if priors is not None and getattr(method, "takes_priors", False):
-            return list(many(pairs, priors=priors))
         return list(many(pairs))
     return [method.register(a, b) for a, b in pairs]
 

@@ -12,7 +12,6 @@ correspondences are in metres in each camera's own frame.
 from __future__ import annotations
 
 import logging
-import math
 import time
 import weakref
 from collections import OrderedDict
@@ -36,11 +35,6 @@ from recon.types import Frame, Intrinsics, PairResult
 logger = logging.getLogger(__name__)
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "default.pt"
-PRIOR_ROLL_MIN_DEG = 15.0
-"""A prior (``register_many``) turned by at least this much about b's optical axis has view b registered turned
-upright against a as well. Below it the network needs no help: without any search it registers 81% of the RedKitchen
-pairs 20 frames apart rolled by up to 60 degrees (``pipelines/pairwise/README.md``), and the roll search's angles are
-20-25 degrees apart."""
 
 
 @dataclass
@@ -73,7 +67,6 @@ class LearnedRegistration(PairwiseMethodBase):
     """
 
     name = "learned"
-    takes_priors = True
 
     def __init__(
         self,
@@ -128,16 +121,8 @@ class LearnedRegistration(PairwiseMethodBase):
     def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
         return self.register_many([(frame_a, frame_b)])[0]
 
-    def register_many(
-        self, pairs: list[tuple[Frame, Frame]], priors: list[np.ndarray | None] | None = None
-    ) -> list[PairResult]:
-        """Register each (frame_a, frame_b), ``batch_size`` pairs per forward pass; never raises per pair.
-
-        priors: per pair a rough ``T_a_b`` or None (a caller's estimate). Where one is turned about b's optical axis
-        by ``PRIOR_ROLL_MIN_DEG`` or more, b is also registered turned upright by it (``upright_turn_deg``) and kept
-        where that is sure and more confident: a fast-rolling camera's loop candidates need no blind roll search.
-        """
-        hints = [upright_turn_deg(p) if p is not None else 0.0 for p in (priors or [None] * len(pairs))]
+    def register_many(self, pairs: list[tuple[Frame, Frame]]) -> list[PairResult]:
+        """Register each (frame_a, frame_b), ``batch_size`` pairs per forward pass; never raises per pair."""
         results: list[PairResult | None] = [None] * len(pairs)
         ready: list[tuple[int, tuple, tuple]] = []
         for n, (a, b) in enumerate(pairs):
@@ -159,8 +144,7 @@ class LearnedRegistration(PairwiseMethodBase):
         for chunk_start in range(0, len(ready), self.batch_size):
             chunk = ready[chunk_start : chunk_start + self.batch_size]
             start = time.perf_counter()
-            turns = [hints[c[0]] for c in chunk]
-            outs = self._run([(c[1], c[2]) for c in chunk], [(c[3], c[4]) for c in chunk], turns)
+            outs = self._run([(c[1], c[2]) for c in chunk], [(c[3], c[4]) for c in chunk])
             seconds = (time.perf_counter() - start) / len(chunk)
             for (n, *_), res in zip(chunk, outs, strict=True):
                 res.seconds = seconds
@@ -181,11 +165,8 @@ class LearnedRegistration(PairwiseMethodBase):
         return prepared
 
     @torch.no_grad()
-    def _run(
-        self, views_a: list[tuple[Frame, tuple]], views_b: list[tuple[Frame, tuple]], turns: list[float]
-    ) -> list[PairResult]:
-        """Register each b to its a: (frame, its resized arrays) per view, features from the cache; where ``turns``
-        (degrees, per pair) reaches ``PRIOR_ROLL_MIN_DEG``, b turned by it too; then the roll search if unsure."""
+    def _run(self, views_a: list[tuple[Frame, tuple]], views_b: list[tuple[Frame, tuple]]) -> list[PairResult]:
+        """Register each b to its a: (frame, its resized arrays) per view, features from the cache."""
         _, depth_a, K_a = to_batch(*zip(*(p for _, p in views_a), strict=True), device=self.device)
         _, depth_b, K_b = to_batch(*zip(*(p for _, p in views_b), strict=True), device=self.device)
         feats = self._features([*views_a, *views_b])
@@ -194,9 +175,6 @@ class LearnedRegistration(PairwiseMethodBase):
         B = len(views_a)
         out = self.model.align(feats[:B], depth_a, K_a, feats[B:], depth_b, K_b, stage="test", generator=generator)
         results = [self._result(out, i) for i in range(B)]
-        for i, turn in enumerate(turns):
-            if abs(turn) >= PRIOR_ROLL_MIN_DEG:
-                results[i] = self._surer(results[i], self._turned(feats[i], depth_a[i], K_a[i], views_b[i][1], turn))
         return [
             self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1]) if self._unsure(result) else result
             for i, result in enumerate(results)
@@ -225,28 +203,20 @@ class LearnedRegistration(PairwiseMethodBase):
 
         A camera roll of 60 degrees defeats an encoder trained on upright video; rolled by the opposite of a
         nearby search angle, b is nearly upright again."""
+        rgb_b, depth_b, K_b = to_batch(*zip(view_b, strict=True), device=self.device)
         best = first
         for angle in self.config.roll_search_test:
-            best = self._surer(best, self._turned(feat_a, depth_a, K_a, view_b, angle))
+            rgb, depth = roll_views(rgb_b, depth_b, K_b, torch.tensor([float(angle)]))
+            feat = self.encoder(rgb)
+            generator = torch.Generator().manual_seed(self.config.seed)
+            out = self.model.align(
+                feat_a[None], depth_a[None], K_a[None], feat, depth, K_b, stage="test", generator=generator
+            )
+            rolled = self._result(out, 0, roll_pose(angle))
+            sure = rolled.success and rolled.confidence >= self.config.roll_search_below
+            if sure and (not best.success or rolled.confidence > best.confidence):
+                best = rolled
         return best
-
-    def _turned(
-        self, feat_a: torch.Tensor, depth_a: torch.Tensor, K_a: torch.Tensor, view_b: tuple, angle: float
-    ) -> PairResult:
-        """b registered rolled by ``angle`` degrees (``recon.model.augment.roll_views``), the roll composed back out
-        of the pose: ``T_a_b`` of b as recorded."""
-        rgb_b, depth_b, K_b = to_batch(*zip(view_b, strict=True), device=self.device)
-        rgb, depth = roll_views(rgb_b, depth_b, K_b, torch.tensor([float(angle)]))
-        generator = torch.Generator().manual_seed(self.config.seed)
-        out = self.model.align(
-            feat_a[None], depth_a[None], K_a[None], self.encoder(rgb), depth, K_b, stage="test", generator=generator
-        )
-        return self._result(out, 0, roll_pose(angle))
-
-    def _surer(self, best: PairResult, turned: PairResult) -> PairResult:
-        """``turned`` where it is itself sure (``model.roll_search_below``) and more confident than ``best``."""
-        sure = turned.success and turned.confidence >= self.config.roll_search_below
-        return turned if sure and (not best.success or turned.confidence > best.confidence) else best
 
     def _features(self, views: list[tuple[Frame, tuple]]) -> torch.Tensor:
         """(N, F, H, W) encoder features of the views' frames, each frame encoded once while it is cached.
@@ -314,14 +284,6 @@ class LearnedRegistration(PairwiseMethodBase):
             points_b=pb,
             weights=w,
         )
-
-
-def upright_turn_deg(T_a_b: np.ndarray) -> float:
-    """The roll (degrees, counter-clockwise in the image, as ``roll_views`` takes it) that turns view b upright
-    against view a under ``T_a_b`` (4, 4): minus the rotation about b's optical axis closest to ``T_a_b``'s (the
-    angle of its rotation block's upper-left 2 x 2, which a pure roll leaves exact)."""
-    R = np.asarray(T_a_b, dtype=np.float64)[:3, :3]
-    return -math.degrees(math.atan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1]))
 
 
 def make_learned(**options: Any) -> LearnedRegistration:

@@ -99,17 +99,11 @@ class RefinedRegistration(PairwiseMethodBase):
         return [e.result for e in self.estimate_many(pairs)]
 
     def estimate_many(
-        self,
-        pairs: list[tuple[Frame, Frame]],
-        inits: list[np.ndarray | None] | None = None,
-        priors: list[np.ndarray | None] | None = None,
+        self, pairs: list[tuple[Frame, Frame]], inits: list[np.ndarray | None] | None = None
     ) -> list[EdgeEstimate]:
         """One ``EdgeEstimate`` per (frame_a, frame_b); ``inits`` (optional, per pair) are guesses of ``T_a_b``
-        refined when the base method fails (e.g. constant velocity for consecutive keyframes); ``priors`` (default:
-        the ``inits``) are rough ``T_a_b`` handed to a base method that takes them (``register_many``), never refined
-        (e.g. a loop candidate's current estimate, whose refinement the caller already tried)."""
-        priors = priors if priors is not None else inits
-        bases = register_many(self.base, pairs, priors) if pairs else []
+        refined when the base method fails (e.g. constant velocity for consecutive keyframes)."""
+        bases = register_many(self.base, pairs) if pairs else []
         guesses = inits if inits is not None else [None] * len(pairs)
         return [self._finish(a, b, r, g) for (a, b), r, g in zip(pairs, bases, guesses, strict=True)]
 

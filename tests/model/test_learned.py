@@ -13,7 +13,7 @@ from recon.errors import CheckpointError
 from recon.geometry import rotation_angle_deg
 from recon.io.formats.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
-from recon.model.augment import roll_frame, roll_pose
+from recon.model.augment import roll_frame
 from recon.model.procrustes import refit_inliers
 from recon.pairwise import learned
 from recon.pairwise.learned import LearnedRegistration
@@ -183,24 +183,3 @@ def test_an_unsure_rolled_pose_never_replaces_the_first(frames: list[Frame]) -> 
     plain = LearnedRegistration(roll_search_test=[]).register(a, b)
     searched = LearnedRegistration(roll_search_below=1.5).register(a, b)
     np.testing.assert_array_equal(searched.T_a_b, plain.T_a_b)
-
-
-def test_a_prior_turned_about_the_optical_axis_turns_view_b_upright_first(frames: list[Frame]) -> None:
-    """A caller's rough pose (a loop candidate's estimate) says how far b is rolled: b is registered turned upright
-    by it, once, with no blind search; a prior turned by less than ``PRIOR_ROLL_MIN_DEG`` changes nothing."""
-    a, b = frames[0], roll_frame(frames[1], 100.0)  # beyond the search's reach
-    truth = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
-    assert learned.upright_turn_deg(truth) == pytest.approx(-100.0, abs=3.0)
-    method = LearnedRegistration(roll_search_test=[])
-    encoded: list[int] = []
-    method.encoder.register_forward_hook(lambda _m, inputs, _o: encoded.append(len(inputs[0])))
-    plain = method.register_many([(a, b)])[0]
-    assert sum(encoded) == 2
-    turned = method.register_many([(a, b)], priors=[truth])[0]
-    assert sum(encoded) == 3  # a and b cached; b turned upright
-    assert plain.confidence < method.config.roll_search_below <= turned.confidence
-    assert rotation_angle_deg(turned.T_a_b[:3, :3] @ truth[:3, :3].T) < 2.0
-    assert np.linalg.norm(turned.T_a_b[:3, 3] - truth[:3, 3]) < 0.03
-    nearly_upright = truth @ roll_pose(-95.0)  # the prior now turned by 5 degrees only
-    again = method.register_many([(a, b)], priors=[nearly_upright])[0]
-    assert sum(encoded) == 3 and np.array_equal(again.T_a_b, plain.T_a_b)

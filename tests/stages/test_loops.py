@@ -321,35 +321,6 @@ def test_verify_refines_the_estimate_first(loop: SyntheticSequence, sequence: Se
     assert not plain.accepted and "no luck" in plain.reason and Failing.asked == 2
 
 
-def test_verify_hands_the_estimate_to_a_method_that_takes_priors(loop: SyntheticSequence, sequence: Sequence) -> None:
-    """An estimate beyond the refinement's reach is no pose, but it still says how the views are turned: a method
-    that takes priors (the learned one turns view b upright by it) gets it with the pair, whether or not the
-    estimate itself was refined first."""
-    from recon.config import RegisterConfig
-    from recon.pairwise.refined import RefinedRegistration
-
-    class Recording:
-        name, takes_priors = "recording", True
-        priors: list = []
-
-        def register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
-            return PairResult.failed("no luck")
-
-        def register_many(self, pairs: list, priors: list | None = None) -> list[PairResult]:
-            Recording.priors.append(priors)
-            return [PairResult.failed("no luck") for _ in pairs]
-
-    far = loop.poses[[0, 133]].copy()
-    far[1, :3, 3] += [0.5, 0.0, 0.0]  # beyond register.refine.guess_max_translation
-    ids = np.array([0, 133])
-    method = RefinedRegistration(Recording(), RegisterConfig())
-    for config in (LoopConfig(), LoopConfig(guess_from_estimate=False)):
-        (edge,) = verify_candidates(sequence, [(0, 133)], method, far, config, keyframe_ids=ids)
-        assert not edge.accepted
-        (prior,) = Recording.priors.pop()
-        np.testing.assert_allclose(prior, relative_pose(far[0], far[1]))
-
-
 def test_the_loops_stage_verifies_no_more_candidates_than_its_budget(
     loop: SyntheticSequence, sequence: Sequence
 ) -> None:

@@ -147,8 +147,11 @@ def _register_batch(
             ov, problem = check(fi, fj, result.T_a_b)
             verdicts.append(_Verdict(result, ov, ov.overlap, ov.residual, problem))
         return verdicts
-    current = [_relative_estimate(cand, lookup) for cand in batch]
-    inits = current if config.guess_from_estimate else [None] * len(batch)
+    inits: list[np.ndarray | None] = [None] * len(batch)
+    if config.guess_from_estimate:
+        for k, cand in enumerate(batch):
+            pose_i, pose_j = lookup(cand.i), lookup(cand.j)
+            inits[k] = relative_pose(pose_i, pose_j) if pose_i is not None and pose_j is not None else None
     from_guess = getattr(method, "estimate_from_guess", None)
     estimates = [
         from_guess(a, b, init) if callable(from_guess) and init is not None else None
@@ -157,17 +160,9 @@ def _register_batch(
     rest = [k for k, e in enumerate(estimates) if e is None]
     retry = [None if callable(from_guess) else inits[k] for k in rest]  # a guess refined above is not tried again
     if rest:
-        # The estimate, even where its refinement failed, still says roughly how the two views are turned.
-        priors = [current[k] for k in rest]
-        for k, e in zip(rest, estimate_many([pairs[k] for k in rest], retry, priors), strict=True):
+        for k, e in zip(rest, estimate_many([pairs[k] for k in rest], retry), strict=True):
             estimates[k] = e
     return [_Verdict(e.result, None, e.overlap, e.residual, method=e.method) for e in estimates if e is not None]
-
-
-def _relative_estimate(cand: LoopCandidate, lookup: Callable[[int], np.ndarray | None]) -> np.ndarray | None:
-    """The current estimate's ``T_i_j`` of a candidate (None where either keyframe has no pose yet)."""
-    pose_i, pose_j = lookup(cand.i), lookup(cand.j)
-    return relative_pose(pose_i, pose_j) if pose_i is not None and pose_j is not None else None
 
 
 def _loop_edge(
