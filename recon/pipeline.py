@@ -42,7 +42,7 @@ from recon.stages.export.figures import report_pictures
 from recon.stages.export.files import export_results
 from recon.stages.export.report import build_report, write_report
 from recon.stages.fuse import HeldFrames, fuse_main_segment
-from recon.stages.loops import LoopsResult, detect_loops
+from recon.stages.loops import LoopsResult, detect_loops, loops_need_fallback
 from recon.stages.optimize import OptimizeResult, optimize_segments
 from recon.stages.prepare import PreparedSequence, prepare_sequence, sequence_fingerprint
 from recon.stages.register import RegisterResult, register_sequence
@@ -271,9 +271,12 @@ class _Run:
         return self._base
 
     def method(self) -> RefinedRegistration:
-        """The base method with refinement and the geometric check, as the loops stage verifies candidates."""
+        """The base method with refinement and the geometric check, as the loops stage verifies candidates (with the
+        register stage's fallback method where ``loops.fallback`` asks for it)."""
         if self._method is None:
-            self._method = RefinedRegistration(self.base_method(), self.config.register)
+            wanted = loops_need_fallback(self.get("register"), self.config.loops.fallback)
+            fallback = checkpoints.make_fallback_method(self.config) if wanted else None
+            self._method = RefinedRegistration(self.base_method(), self.config.register, fallback)
         return self._method
 
     def _compute_register(self) -> RegisterResult:

@@ -255,23 +255,23 @@ class LoopConfig:
     proximity_max_angle_deg: float = 30.0
     """... and optical axes within this many degrees of each other."""
     proximity_rank: Literal["distance", "drift"] = "drift"
-    """Order of the proximity candidates before the cap: ``distance`` (nearest first) or ``drift`` (distance over
-    the square root of the frames between the two: a revisit after a long excursion bounds more drift)."""
+    """Proximity candidates' order: ``distance`` or ``drift`` (distance / sqrt(frames between): long excursions)."""
     max_candidates: int = 200
     """At most this many candidates in all, taken alternately from the best appearance and proximity ones."""
     candidates_per_keyframe: float = 0.5
-    """... and at most this many per keyframe (0 = off): the budget follows the trajectory's length (past it the
-    kitchen gained nothing: ``pipelines/reconstruct/README.md``, 2026-12-21)."""
+    """... and at most this many per keyframe (0 = off): the budget follows the trajectory's length."""
     min_confidence: float = 0.3
     """A loop's registration confidence (inlier ratio) must reach this."""
     max_estimate_translation: float = 0.0
-    """Reject a loop whose pose differs from the current estimate's relative pose by more than this many
-    metres (0 = off: drift is what loops correct, so this only suits a trusted estimate)."""
+    """Reject a loop whose pose differs from the estimate's by more than this, metres (0 = off: loops fix drift)."""
     max_estimate_rotation_deg: float = 0.0  # the same for rotation, degrees (0 = off)
     batch_size: int = 8  # candidates per ``register_many`` call (methods that batch, e.g. ``learned`` on a GPU)
     guess_from_estimate: bool = True
     """Refine the current (chained) estimate's relative pose of a candidate (within ``register.refine.guess_max_*``)
     and check it like any other; the pairwise method's pose only where that fails (False: the method's only)."""
+    fallback: Literal["auto", "on", "off"] = "auto"
+    """``register.fallback_method`` for candidates whose pose fails too; ``auto``: where under half the odometry
+    edges were tracked (``stages.loops.loops_need_fallback``: a keyframe-only recording's loops correct most)."""
     roll_search: bool = False
     """The learned method's roll search (``model.roll_search_test``) for loop candidates too (most that reach it do
     not overlap: 5-7 s more on the kitchen, nothing gained; the refined estimate above is roll-agnostic)."""

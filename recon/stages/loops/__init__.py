@@ -19,11 +19,12 @@ import numpy as np
 from recon.config import CheckConfig, LoopConfig
 from recon.framecache import FrameGetter
 from recon.pairwise.base import PairwiseMethod
+from recon.pairwise.refined import MOTION_GUESS
 from recon.stages.loops.candidates import LoopCandidate, candidate_budget, score_candidates
 from recon.stages.loops.verify import LoopEdge, verify_candidates
 from recon.stages.register import RegisterResult
 
-__all__ = ["LoopEdge", "LoopsResult", "detect_loops", "suppress_neighbours"]
+__all__ = ["LoopEdge", "LoopsResult", "detect_loops", "loops_need_fallback", "suppress_neighbours"]
 
 
 @dataclass
@@ -37,6 +38,19 @@ class LoopsResult:
     @property
     def accepted(self) -> list[LoopEdge]:
         return [e for e in self.edges if e.accepted]
+
+
+def loops_need_fallback(register: RegisterResult, mode: str) -> bool:
+    """Whether loop candidates are verified with the register stage's fallback method too (``loops.fallback``):
+    ``on``, ``off``, or ``auto``: where fewer than half of ``register``'s odometry edges were tracked (measured by
+    refining the tracked motion). Video that tracking follows has a trajectory that is locally better than a loop's
+    pose: on the RedKitchen at full rate, upright and rolled, the fallback's extra loops (61 -> 82, 58 -> 96 kept)
+    cost 8-14 s and 0.1-0.2 cm of ATE. Keyframes registered pair by pair drift more, and loops correct it: every 10th
+    and 20th frame, upright and rolled, ATE fell 10-23% with it (``pipelines/robustness/README.md``)."""
+    if mode != "auto":
+        return mode == "on"
+    odometry = [e for e in register.edges if e.kind == "odometry"]
+    return 2 * sum(e.method == MOTION_GUESS for e in odometry) < len(odometry)
 
 
 def detect_loops(
