@@ -269,7 +269,7 @@ class LoopConfig:
     guess_from_estimate: bool = True
     """Refine the current (chained) estimate's relative pose of a candidate (within ``register.refine.guess_max_*``)
     and check it like any other; the pairwise method's pose only where that fails (False: the method's only)."""
-    fallback: Literal["auto", "on", "off"] = "auto"
+    fallback: Literal["auto", "always", "never"] = "auto"
     """``register.fallback_method`` for candidates whose pose fails too; ``auto``: where under half the odometry
     edges were tracked (``stages.loops.loops_need_fallback``: a keyframe-only recording's loops correct most)."""
     roll_search: bool = False

@@ -106,7 +106,7 @@ def test_loops_fall_back_where_the_odometry_was_mostly_registered_pair_by_pair()
         MOTION_GUESS, "learned", "sift-refit", extra=(Edge(0, 2, np.eye(4), kind="skip", method=MOTION_GUESS),) * 3
     )
     assert not loops_need_fallback(tracked, "auto") and loops_need_fallback(paired, "auto")
-    assert loops_need_fallback(tracked, "on") and not loops_need_fallback(paired, "off")
+    assert loops_need_fallback(tracked, "always") and not loops_need_fallback(paired, "never")
     assert not loops_need_fallback(register(), "auto")  # no odometry at all: nothing to correct
 
 

@@ -42,13 +42,13 @@ class LoopsResult:
 
 def loops_need_fallback(register: RegisterResult, mode: str) -> bool:
     """Whether loop candidates are verified with the register stage's fallback method too (``loops.fallback``):
-    ``on``, ``off``, or ``auto``: where fewer than half of ``register``'s odometry edges were tracked (measured by
+    ``always``, ``never``, or ``auto``: where fewer than half of ``register``'s odometry edges were tracked (measured by
     refining the tracked motion). Video that tracking follows has a trajectory that is locally better than a loop's
     pose: on the RedKitchen at full rate, upright and rolled, the fallback's extra loops (61 -> 82, 58 -> 96 kept)
     cost 8-14 s and 0.1-0.2 cm of ATE. Keyframes registered pair by pair drift more, and loops correct it: every 10th
     and 20th frame, upright and rolled, ATE fell 10-23% with it (``pipelines/robustness/README.md``)."""
     if mode != "auto":
-        return mode == "on"
+        return mode == "always"
     odometry = [e for e in register.edges if e.kind == "odometry"]
     return 2 * sum(e.method == MOTION_GUESS for e in odometry) < len(odometry)
 
