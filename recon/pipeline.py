@@ -274,7 +274,7 @@ class _Run:
         """The base method with refinement and the geometric check, as the loops stage verifies candidates (with the
         register stage's fallback method where ``loops.fallback`` asks for it)."""
         if self._method is None:
-            wanted = loops_need_fallback(self.get("register"), self.config.loops.fallback)
+            wanted = loops_need_fallback(self.sequence.timestamps, self.config.loops.fallback)
             fallback = checkpoints.make_fallback_method(self.config) if wanted else None
             self._method = RefinedRegistration(self.base_method(), self.config.register, fallback)
         return self._method

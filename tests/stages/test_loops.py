@@ -17,13 +17,12 @@ from recon.descriptors import appearance_descriptor, appearance_descriptors, nor
 from recon.errors import ConfigError
 from recon.geometry import invert_pose, make_pose, relative_pose, rotation_angle_deg, so3_exp
 from recon.pairwise import make_method
-from recon.pairwise.refined import MOTION_GUESS
 from recon.stages.loops import detect_loops, loops_need_fallback
 from recon.stages.loops.candidates import LoopCandidate, candidate_budget, find_candidates, score_candidates
 from recon.stages.loops.verify import verify_candidates
 from recon.stages.register import RegisterResult
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
-from recon.types import Edge, Frame, PairResult, Sequence
+from recon.types import Frame, PairResult, Sequence
 
 DEG_PER_FRAME = 2.7
 N_FRAMES = 160
@@ -90,24 +89,14 @@ def test_loop_config_is_a_config_section() -> None:
         load_config(overrides=["loops.fallback=sometimes"])
 
 
-def test_loops_fall_back_where_the_odometry_was_mostly_registered_pair_by_pair() -> None:
-    """``auto``: the register stage's fallback verifies loops too where under half the odometry edges were tracked
-    (a keyframe-only recording), not where tracking measured most; skip edges and bridges do not count."""
-
-    def register(*methods: str, extra: tuple[Edge, ...] = ()) -> RegisterResult:
-        edges = [Edge(k, k + 1, np.eye(4), method=m) for k, m in enumerate(methods)] + list(extra)
-        n = len(methods) + 1
-        return RegisterResult(
-            np.arange(n), np.zeros(n, int), np.tile(np.eye(4), (n, 1, 1)), edges, np.zeros((n, 4)), np.ones(n)
-        )
-
-    tracked = register(MOTION_GUESS, MOTION_GUESS, "learned")
-    paired = register(
-        MOTION_GUESS, "learned", "sift-refit", extra=(Edge(0, 2, np.eye(4), kind="skip", method=MOTION_GUESS),) * 3
-    )
-    assert not loops_need_fallback(tracked, "auto") and loops_need_fallback(paired, "auto")
-    assert loops_need_fallback(tracked, "always") and not loops_need_fallback(paired, "never")
-    assert not loops_need_fallback(register(), "auto")  # no odometry at all: nothing to correct
+def test_loops_fall_back_for_a_keyframe_only_recording_not_for_video() -> None:
+    """``auto``: the register stage's fallback verifies loops too where the frames are 0.25 s apart or more (median:
+    a keyframe-only capture, ~0.7 s), not for 30 fps video, nor for one frame; ``always`` and ``never`` force it."""
+    video, keyframes = np.arange(50) / 30.0, np.arange(50) * 0.7
+    stuttering = np.sort(np.r_[np.arange(20) / 30.0, 10 + np.arange(5)])  # a pause or two in 30 fps video
+    assert not loops_need_fallback(video, "auto") and loops_need_fallback(keyframes, "auto")
+    assert not loops_need_fallback(stuttering, "auto") and not loops_need_fallback(np.zeros(1), "auto")
+    assert loops_need_fallback(video, "always") and not loops_need_fallback(keyframes, "never")
 
 
 # ------------------------------------------------------------------------------------------- descriptors

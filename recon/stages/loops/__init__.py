@@ -19,7 +19,6 @@ import numpy as np
 from recon.config import CheckConfig, LoopConfig
 from recon.framecache import FrameGetter
 from recon.pairwise.base import PairwiseMethod
-from recon.pairwise.refined import MOTION_GUESS
 from recon.stages.loops.candidates import LoopCandidate, candidate_budget, score_candidates
 from recon.stages.loops.verify import LoopEdge, verify_candidates
 from recon.stages.register import RegisterResult
@@ -40,17 +39,22 @@ class LoopsResult:
         return [e for e in self.edges if e.accepted]
 
 
-def loops_need_fallback(register: RegisterResult, mode: str) -> bool:
+SPARSE_FRAME_INTERVAL_S = 0.25
+"""``loops.fallback=auto``: a recording whose frames are at least this far apart (median, seconds: 4 fps or fewer) is
+keyframe-only. 30 fps video is 0.033 s; the keyframe-only captures ``recon`` is for, about 0.7 s."""
+
+
+def loops_need_fallback(timestamps: np.ndarray, mode: str) -> bool:
     """Whether loop candidates are verified with the register stage's fallback method too (``loops.fallback``):
-    ``always``, ``never``, or ``auto``: where fewer than half of ``register``'s odometry edges were tracked (measured by
-    refining the tracked motion). Video that tracking follows has a trajectory that is locally better than a loop's
-    pose: on the RedKitchen at full rate, upright and rolled, the fallback's extra loops (61 -> 82, 58 -> 96 kept)
-    cost 8-14 s and 0.1-0.2 cm of ATE. Keyframes registered pair by pair drift more, and loops correct it: every 10th
-    and 20th frame, upright and rolled, ATE fell 10-23% with it (``pipelines/robustness/README.md``)."""
+    ``always``, ``never``, or ``auto``: for a keyframe-only recording (``timestamps``: (N,) seconds of the frames
+    reconstructed, their median gap at least ``SPARSE_FRAME_INTERVAL_S``), whose keyframes are registered pair by
+    pair and drift, so that its loops correct most of the trajectory: RedKitchen every 10th and 20th frame, upright
+    and rolled, ATE 10-23% lower with it. Not for video: at full rate the fallback's extra loops (61 -> 82 kept) cost
+    the kitchen 7 s and 0.1 cm, and a rolled SUN3D clip 0.4 cm (``pipelines/robustness/README.md``)."""
     if mode != "auto":
         return mode == "always"
-    odometry = [e for e in register.edges if e.kind == "odometry"]
-    return 2 * sum(e.method == MOTION_GUESS for e in odometry) < len(odometry)
+    gaps = np.diff(np.asarray(timestamps, dtype=np.float64))
+    return len(gaps) > 0 and float(np.median(gaps)) >= SPARSE_FRAME_INTERVAL_S
 
 
 def detect_loops(
