@@ -25,6 +25,7 @@ import os
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -234,7 +235,7 @@ def _sequence_folder(dataset: str, data: Path, out: Path) -> Path:
     return _written(folder, "synthetic_config.json", asdict(config), lambda: write_synthetic(folder, config))
 
 
-def _written(folder: Path, stamp_name: str, made: dict[str, Any], write: Any) -> Path:
+def _written(folder: Path, stamp_name: str, made: dict[str, Any], write: Callable[[], object]) -> Path:
     """``folder``, written by ``write()`` unless its stamp file already records ``made`` (then kept as it is)."""
     stamp = folder / stamp_name
     wanted = json.dumps(made, default=str, sort_keys=True)

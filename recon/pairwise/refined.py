@@ -22,10 +22,7 @@ from recon.odometry import CloudCache, refine_pose
 from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
 from recon.types import Frame, PairResult
 
-__all__ = ["MOTION_GUESS", "EdgeEstimate", "RefinedRegistration", "edge_information"]
-
-MOTION_GUESS = "motion guess"
-"""The method an estimate names when its pose is a caller's guess refined (e.g. the tracked motion)."""
+__all__ = ["EdgeEstimate", "RefinedRegistration", "edge_information"]
 
 
 def edge_information(points_i: np.ndarray, points_j: np.ndarray, T_i_j: np.ndarray, sigma: float) -> np.ndarray:
@@ -133,7 +130,7 @@ class RefinedRegistration(PairwiseMethodBase):
                 best = again
         if guess is not None and cfg.refine.enabled and not (best.passed and best.refined):
             second = self._attempt(frame_a, frame_b, guess, True)
-            second.method = MOTION_GUESS
+            second.method = "motion guess"
             if second.passed and second.refined:
                 best = second
         extra = {
@@ -165,7 +162,7 @@ class RefinedRegistration(PairwiseMethodBase):
         attempt = self._attempt(frame_a, frame_b, guess, True)
         if not (attempt.passed and attempt.refined):
             return None
-        attempt.method = MOTION_GUESS
+        attempt.method = "motion guess"
         extra = {"base_confidence": 0.0, "refine_fitness": attempt.fitness, "refine_reason": attempt.refine_reason}
         return self._estimate(attempt, 0.0, start, extra)
 
