@@ -271,7 +271,7 @@ class LoopConfig:
     and check it like any other; the pairwise method's pose only where that fails (False: the method's only)."""
     fallback: Literal["auto", "always", "never"] = "auto"
     """``register.fallback_method`` for candidates whose pose fails too; ``auto``: for a keyframe-only recording
-    (frames 0.25 s apart or more: ``stages.loops.loops_need_fallback``), whose loops correct most of its drift."""
+    (frames 0.1 s apart or more: ``stages.loops.loops_need_fallback``), whose loops correct most of its drift."""
     roll_search: bool = False
     """The learned method's roll search (``model.roll_search_test``) for loop candidates too (most that reach it do
     not overlap: 5-7 s more on the kitchen, nothing gained; the refined estimate above is roll-agnostic)."""

@@ -90,11 +90,12 @@ def test_loop_config_is_a_config_section() -> None:
 
 
 def test_loops_fall_back_for_a_keyframe_only_recording_not_for_video() -> None:
-    """``auto``: the register stage's fallback verifies loops too where the frames are 0.25 s apart or more (median:
+    """``auto``: the register stage's fallback verifies loops too where the frames are 0.1 s apart or more (median:
     a keyframe-only capture, ~0.7 s), not for 30 fps video, nor for one frame; ``always`` and ``never`` force it."""
-    video, keyframes = np.arange(50) / 30.0, np.arange(50) * 0.7
+    video, every_5th, keyframes = np.arange(50) / 30.0, np.arange(50) / 6.0, np.arange(50) * 0.7
     stuttering = np.sort(np.r_[np.arange(20) / 30.0, 10 + np.arange(5)])  # a pause or two in 30 fps video
     assert not loops_need_fallback(video, "auto") and loops_need_fallback(keyframes, "auto")
+    assert loops_need_fallback(every_5th, "auto") and not loops_need_fallback(video[::2], "auto")
     assert not loops_need_fallback(stuttering, "auto") and not loops_need_fallback(np.zeros(1), "auto")
     assert loops_need_fallback(video, "always") and not loops_need_fallback(keyframes, "never")
 

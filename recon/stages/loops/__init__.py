@@ -39,18 +39,19 @@ class LoopsResult:
         return [e for e in self.edges if e.accepted]
 
 
-SPARSE_FRAME_INTERVAL_S = 0.25
-"""``loops.fallback=auto``: a recording whose frames are at least this far apart (median, seconds: 4 fps or fewer) is
-keyframe-only. 30 fps video is 0.033 s; the keyframe-only captures ``recon`` is for, about 0.7 s."""
+SPARSE_FRAME_INTERVAL_S = 0.1
+"""``loops.fallback=auto``: a recording whose frames are at least this far apart (median, seconds: 10 fps or fewer)
+is keyframe-only. 30 fps video is 0.033 s (where the fallback was measured to cost), the keyframe-only captures
+``recon`` is for about 0.7 s; RedKitchen every 5th frame (0.17 s) gained from it too."""
 
 
 def loops_need_fallback(timestamps: np.ndarray, mode: str) -> bool:
     """Whether loop candidates are verified with the register stage's fallback method too (``loops.fallback``):
     ``always``, ``never``, or ``auto``: for a keyframe-only recording (``timestamps``: (N,) seconds of the frames
     reconstructed, their median gap at least ``SPARSE_FRAME_INTERVAL_S``), whose keyframes are registered pair by
-    pair and drift, so that its loops correct most of the trajectory: RedKitchen every 10th and 20th frame, upright
-    and rolled, ATE 10-23% lower with it. Not for video: at full rate the fallback's extra loops (61 -> 82 kept) cost
-    the kitchen 7 s and 0.1 cm, and a rolled SUN3D clip 0.4 cm (``pipelines/robustness/README.md``)."""
+    pair and drift, so that its loops correct most of the trajectory: RedKitchen every 5th, 10th and 20th frame,
+    upright and rolled, ATE 5-23% lower with it. Not for video: at full rate the fallback's extra loops (61 -> 82
+    kept) cost the kitchen 7 s and 0.1 cm, and a rolled SUN3D clip 0.4 cm (``pipelines/robustness/README.md``)."""
     if mode != "auto":
         return mode == "always"
     gaps = np.diff(np.asarray(timestamps, dtype=np.float64))
