@@ -1,4 +1,4 @@
-"""Stress versions of real recordings: the camera rolling fast about its optical axis.
+"""Stress versions of real recordings: the camera rolling fast about its optical axis, and motion blur.
 
 The shared recordings are handheld video held nearly upright; the recordings ``recon`` is judged on include fast
 roll. ``rolled_sequence`` turns every frame of a real sequence by its own angle about the principal point
@@ -13,18 +13,27 @@ A rolled frame's corners fall outside the recorded image: they are black with no
 nothing). Colour must already be registered to depth (``recon.stages.prepare.apply_color_registration``) where the
 recording needs it: a raw Kinect frame's colour-to-depth offset is fixed in the image, and rolling the images
 after the fact would turn it with every frame, which no real camera does.
+
+``motion_blurred_sequence`` smears every colour image along the camera's own motion (from the ground truth), as a
+shutter open while the camera moves: a fast-moving handheld camera's frames are blurred, the shared recordings'
+mostly sharp. Subsampled afterwards, a recording blurred over ``streak_frames=k`` stands for a camera k times as
+fast whose shutter is open for a whole frame interval:
+
+    blurred = motion_blurred_sequence(sequence, streak_frames=2.0).select(range(0, len(sequence), 2))
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 
+from recon.geometry import pixel_grid, project, scale_motion
 from recon.model.augment import roll_frame, roll_pose
-from recon.types import Frame, Sequence, Trajectory
+from recon.types import Frame, Intrinsics, Sequence, Trajectory
 
-__all__ = ["roll_schedule", "rolled_sequence"]
+__all__ = ["motion_blurred_sequence", "roll_schedule", "rolled_sequence"]
 
 
 def roll_schedule(n_frames: int, amplitude_deg: float = 60.0, period_frames: float = 120.0) -> np.ndarray:
@@ -55,3 +64,63 @@ def rolled_sequence(sequence: Sequence, angles_deg: np.ndarray) -> Sequence:
         turns = np.stack([roll_pose(float(a)) for a in angles[sequence.ground_truth_index]])
         ground_truth = Trajectory(ground_truth.timestamps, ground_truth.poses @ turns)
     return replace(sequence, name=f"{sequence.name} (rolled)", load=rolled, ground_truth=ground_truth)
+
+
+def motion_blurred_sequence(sequence: Sequence, streak_frames: float = 1.0, samples: int = 9) -> Sequence:
+    """``sequence`` with each colour image blurred along the camera's motion while its shutter is open.
+
+    The shutter is open while the camera covers ``streak_frames`` times its motion from frame i to frame i + 1
+    (to i from i - 1 for the last frame; ground-truth poses, camera-to-world, metres), centred on frame i's pose.
+    The blurred image is the mean of ``samples`` views along that motion, each the recorded image warped by the
+    flow of its own depth (pixels without depth take the frame's median depth: the flow of a turning camera hardly
+    depends on depth). Depth stays as recorded; the ground truth is unchanged. Frames still decode lazily, each
+    with its neighbour's pose only, not its images. Raises ValueError without a ground-truth pose for every frame.
+    """
+    if streak_frames < 0 or samples < 1:
+        raise ValueError(f"streak_frames must be >= 0 and samples >= 1, got {streak_frames} and {samples}")
+    poses = _frame_poses(sequence)
+    load, intrinsics = sequence.load, sequence.intrinsics
+
+    def blurred(i: int) -> tuple[np.ndarray, np.ndarray]:
+        color, depth = load(i)
+        if len(poses) < 2 or streak_frames == 0:
+            return color, depth
+        n = i + 1 if i + 1 < len(poses) else i - 1
+        step = np.linalg.inv(poses[i]) @ poses[n]  # T_i_n: the camera's motion over one frame interval
+        per_frame = step if n > i else np.linalg.inv(step)
+        return _blur_along(color, depth, intrinsics, per_frame, streak_frames, samples), depth
+
+    return replace(sequence, name=f"{sequence.name} (motion blur {streak_frames:g} frames)", load=blurred)
+
+
+def _frame_poses(sequence: Sequence) -> np.ndarray:
+    """(N, 4, 4) camera-to-world ground-truth pose of every frame of ``sequence``; ValueError if one is missing."""
+    index = sequence.ground_truth_index
+    if sequence.ground_truth is None or index is None or set(np.asarray(index).tolist()) < set(range(len(sequence))):
+        raise ValueError(f"{sequence.name}: motion blur needs a ground-truth pose for every frame")
+    poses = np.empty((len(sequence), 4, 4))
+    poses[np.asarray(index)] = sequence.ground_truth.poses
+    return poses
+
+
+def _blur_along(
+    color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, T_step: np.ndarray, streak: float, samples: int
+) -> np.ndarray:
+    """(H, W, 3) uint8 ``color`` averaged over the views of cameras at s * ``T_step`` (the camera-i-to-i+1 motion),
+    s evenly in [-streak / 2, streak / 2]; ``depth`` (H, W) metres gives each pixel's flow."""
+    height, width = depth.shape
+    valid = depth > 0
+    fill = float(np.median(depth[valid])) if valid.any() else 2.0
+    z = np.where(valid, depth, fill).astype(np.float64).reshape(-1)
+    u, v = pixel_grid(width, height)
+    k = intrinsics
+    points = np.stack([(u.reshape(-1) - k.cx) / k.fx * z, (v.reshape(-1) - k.cy) / k.fy * z, z], axis=1)
+    total = np.zeros(color.shape, dtype=np.float32)
+    for s in np.linspace(-streak / 2.0, streak / 2.0, samples):
+        moved = scale_motion(T_step, float(s))
+        seen, _ = project((points - moved[:3, 3]) @ moved[:3, :3], intrinsics)  # R^T (p - t): in the moved camera
+        # The moved camera sees at pixel p what the recorded image holds about p - flow(p).
+        map_x = (2.0 * u - seen[:, 0].reshape(height, width)).astype(np.float32)
+        map_y = (2.0 * v - seen[:, 1].reshape(height, width)).astype(np.float32)
+        total += cv2.remap(color, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.clip(np.round(total / samples), 0, 255).astype(np.uint8)

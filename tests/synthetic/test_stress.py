@@ -1,15 +1,22 @@
-"""Stress versions of recordings: the rolled frames and their composed ground truth describe the same scene."""
+"""Stress versions of recordings: the rolled frames and their composed ground truth describe the same scene; motion
+blur smears each image along its camera's own motion, as far as the streak says."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from recon.geometry import backproject, invert_pose, nearest_pixels, transform_points
+from recon.geometry import backproject, invert_pose, make_pose, nearest_pixels, so3_exp, transform_points
 from recon.io import open_sequence
 from recon.io.convert import convert_sequence
-from recon.synthetic import SyntheticConfig, render_sequence, roll_schedule, rolled_sequence
-from recon.types import Sequence
+from recon.synthetic import (
+    SyntheticConfig,
+    motion_blurred_sequence,
+    render_sequence,
+    roll_schedule,
+    rolled_sequence,
+)
+from recon.types import Intrinsics, Sequence, Trajectory
 
 ANGLES = np.array([0.0, 35.0, -50.0])
 
@@ -65,3 +72,72 @@ def test_a_rolled_copy_written_as_a_tum_folder_reads_back_with_its_composed_pose
     assert len(back) == len(upright)
     assert np.allclose(back.ground_truth.poses, rolled.ground_truth.poses, atol=1e-4)
     assert np.abs(back[2].depth - rolled[2].depth).max() < 1e-3  # 5000 units a metre
+
+
+LINE_COLUMNS = (40, 120)
+"""Bright vertical lines on black: one on each half of a 160 x 120 image."""
+
+
+def _lines_sequence(motion: np.ndarray, depth_left: float, depth_right: float) -> Sequence:
+    """Three frames of the same image (vertical lines at ``LINE_COLUMNS``, a horizontal one at row 30), the camera
+    moving by ``motion`` (4, 4, camera i to i + 1) a frame; depth ``depth_left`` / ``depth_right`` metres by half."""
+    color = np.zeros((120, 160, 3), dtype=np.uint8)
+    color[:, list(LINE_COLUMNS)] = 200
+    color[30, :] = 200
+    depth = np.full((120, 160), depth_left, dtype=np.float32)
+    depth[:, 80:] = depth_right
+    poses = np.stack([np.eye(4), motion, motion @ motion])
+    return Sequence(
+        name="lines",
+        format="test",
+        intrinsics=Intrinsics(100.0, 100.0, 79.5, 59.5, 160, 120),
+        timestamps=np.arange(3) / 30.0,
+        load=lambda i: (color.copy(), depth.copy()),
+        ground_truth=Trajectory(np.arange(3) / 30.0, poses),
+    )
+
+
+def _spread(row: np.ndarray, column: int) -> int:
+    """Pixels within 15 of ``column`` that the line at it reaches (brighter than 2 of its 200)."""
+    return int((row[column - 15 : column + 16] > 2).sum())
+
+
+def test_a_turning_camera_smears_lines_across_its_motion_by_the_streak_and_keeps_the_light() -> None:
+    yaw = make_pose(so3_exp(np.array([0.0, np.radians(2.0), 0.0])), np.zeros(3))
+    sequence = _lines_sequence(yaw, 2.0, 2.0)
+    sharp = sequence[1].color[..., 0].astype(np.float64)
+    blurred_frame = motion_blurred_sequence(sequence, streak_frames=3.0, samples=15)[1]
+    blurred = blurred_frame.color[..., 0].astype(np.float64)
+    row = blurred[90]
+    for column in LINE_COLUMNS:
+        # A yaw moves a pixel x from the centre by fx (1 + (x / fx)^2) radians: 3 frames of it, plus bilinear's pixel;
+        # centred where the line was, its light kept.
+        expected = 3.0 * 100.0 * np.radians(2.0) * (1.0 + ((column - 79.5) / 100.0) ** 2) + 1.0
+        assert abs(_spread(row, column) - expected) <= 1.5
+        near = np.abs(np.arange(160) - column) <= 15
+        assert abs(np.average(np.arange(160)[near], weights=row[near]) - column) < 0.5
+        assert row[column - 15 : column + 16].sum() == pytest.approx(
+            sharp[90, column - 15 : column + 16].sum(), rel=0.05
+        )
+    # Along the motion nothing moves across it: the horizontal line stays one row thick.
+    assert blurred[30, 60] > 150 and blurred[26:29, 60].max() < 5 and blurred[32:35, 60].max() < 5
+    assert np.array_equal(blurred_frame.depth, sequence[1].depth)
+    assert np.allclose(blurred_frame.T_world_cam, sequence[1].T_world_cam)
+
+
+def test_a_sliding_camera_blurs_the_near_surface_more_than_the_far_one() -> None:
+    slide = make_pose(np.eye(3), np.array([0.02, 0.0, 0.0]))  # 2 px a frame at 1 m, 0.5 px at 4 m
+    blurred = motion_blurred_sequence(_lines_sequence(slide, 1.0, 4.0), streak_frames=5.0, samples=21)
+    row = blurred[2].color[90, :, 0]  # the last frame: its motion from the one before
+    near, far = _spread(row, LINE_COLUMNS[0]), _spread(row, LINE_COLUMNS[1])
+    assert abs(near - 11) <= 1.5 and far <= 5  # 10 and 2.5 px of motion, plus bilinear's pixel
+
+
+def test_no_streak_keeps_the_images_and_blur_needs_every_frames_pose() -> None:
+    sequence = _lines_sequence(make_pose(np.eye(3), np.array([0.05, 0.0, 0.0])), 1.0, 1.0)
+    assert np.array_equal(motion_blurred_sequence(sequence, streak_frames=0.0)[1].color, sequence[1].color)
+    no_pose = Sequence("bare", "test", sequence.intrinsics, sequence.timestamps, sequence.load)
+    with pytest.raises(ValueError, match="bare: motion blur needs a ground-truth pose for every frame"):
+        motion_blurred_sequence(no_pose)
+    with pytest.raises(ValueError, match="streak_frames"):
+        motion_blurred_sequence(sequence, streak_frames=-1.0)
