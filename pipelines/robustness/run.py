@@ -1,13 +1,14 @@
-"""Robustness benchmark: recon run on subsampled and rolled shared sequences and on stressed synthetic rooms.
+"""Robustness benchmark: recon run on subsampled, rolled and blurred shared sequences and on stressed synthetic rooms.
 
 The shared real sequences at full rate and subsampled (keyframe-only recordings of the same scenes), each also
-rolled (the camera swinging about its optical axis), the synthetic room without and with moving objects and at
-fast rotation; ATE against the full-rate run, mesh F-score, and the trust verdict.
+rolled (the camera swinging about its optical axis) and motion-blurred (as by a faster camera), the synthetic room
+without and with moving objects and at fast rotation; ATE against the full-rate run, mesh F-score, the trust
+verdict.
 
 Each run is one child process, ``python -m recon.cli run SEQ --out DIR [--set input.step=N] [--set ...]``, in the
 default configuration unless ``--set`` names a variant. Glue only: ATE from ``recon.evaluate``, mesh metrics from
 ``recon.evaluate.mesh``, the trust verdict from report.json's ``trust`` section (or, where the report has none,
-``recon.stages.export.trust.assess_trust`` of the report), the synthetic and rolled sets from ``recon.synthetic``,
+``recon.stages.export.trust.assess_trust`` of the report), the synthetic and stressed sets from ``recon.synthetic``,
 the real sets' mesh reference from ``pipelines/reconstruct/gt_poses.py`` (fusion at the ground-truth poses).
 
     python pipelines/robustness/run.py --out /work/bench/robustness --quick
@@ -44,6 +45,7 @@ from recon.stages.export.trust import assess_trust
 from recon.stages.prepare import apply_color_registration
 from recon.synthetic import (
     SyntheticConfig,
+    motion_blurred_sequence,
     render_sequence,
     roll_schedule,
     rolled_sequence,
@@ -85,11 +87,18 @@ REAL: dict[str, str] = {
 }
 """Real dataset name -> folder under the data root; each runs at full rate and subsampled."""
 
-ROLLED: dict[str, str] = {f"{name}-rolled": name for name in REAL}
-"""Rolled dataset name -> the real one it is made from (into OUT/data/<name>, colour registered to depth first,
-every frame rolled by ``roll_schedule``: +-60 degrees, a swing every 120 frames, up to 3.1 degrees a frame);
-runs at full rate and subsampled, like the real sets."""
-ROLL_SCHEDULE = {"amplitude_deg": 60.0, "period_frames": 120.0}
+STRESSES: dict[str, dict[str, float]] = {
+    "rolled": {"amplitude_deg": 60.0, "period_frames": 120.0},
+    "blurred": {"streak_frames": 2.0},
+}
+"""Stress -> its settings. ``rolled``: every frame turned by ``roll_schedule`` (+-60 degrees, a swing every 120
+frames, up to 3.1 degrees a frame). ``blurred``: every colour image smeared by ``motion_blurred_sequence`` along the
+camera's motion over 2 frames of the recording (every 2nd frame of it: a camera twice as fast whose shutter is open
+for the whole frame interval; every 5th: five times as fast, open for 40% of it)."""
+
+STRESSED: dict[str, tuple[str, str]] = {f"{name}-{stress}": (name, stress) for stress in STRESSES for name in REAL}
+"""Stressed dataset name -> (the real one it is made from, the stress); written into OUT/data/<name> with the colour
+registered to depth first; runs at full rate and subsampled like the real sets, its ratio taken to the real set."""
 
 SYNTHETIC: dict[str, SyntheticConfig] = {
     "synthetic": SYNTHETIC_CONFIG,
@@ -107,12 +116,12 @@ BASELINE = {
     "synthetic-moving": "synthetic",
     "synthetic-crowd": "synthetic",
     "synthetic-fast-rotation": "synthetic",
-    **ROLLED,
+    **{name: real for name, (real, _) in STRESSED.items()},
 }
 """Dataset -> the dataset whose full-rate ATE its ratio is taken to (default: itself)."""
 
-DATASETS = [*REAL, *ROLLED, *SYNTHETIC]
-QUICK_SKIP = ("7scenes-redkitchen", "7scenes-redkitchen-rolled")
+DATASETS = [*REAL, *STRESSED, *SYNTHETIC]
+QUICK_SKIP = ("7scenes-redkitchen", "7scenes-redkitchen-rolled", "7scenes-redkitchen-blurred")
 DEFAULT_STEPS = (5, 10, 20)
 MIN_FRAMES = 3
 """A subsampling that leaves fewer frames than this is skipped."""
@@ -223,14 +232,15 @@ def row_label(r: Row) -> str:
 
 
 def _sequence_folder(dataset: str, data: Path, out: Path) -> Path:
-    """The dataset's sequence folder; a synthetic or rolled one is written first unless already there as asked."""
+    """The dataset's sequence folder; a synthetic or stressed one is written first unless already there as asked."""
     if dataset in REAL:
         return (data / REAL[dataset]).resolve()
     folder = out / "data" / dataset.replace("/", "__")
-    if dataset in ROLLED:
-        source = (data / REAL[ROLLED[dataset]]).resolve()
-        made = {"source": str(source), **ROLL_SCHEDULE}
-        return _written(folder, "rolled.json", made, lambda: _write_rolled(source, folder))
+    if dataset in STRESSED:
+        real, stress = STRESSED[dataset]
+        source = (data / REAL[real]).resolve()
+        made = {"source": str(source), **STRESSES[stress]}
+        return _written(folder, f"{stress}.json", made, lambda: _write_stressed(source, folder, stress))
     config = SYNTHETIC[dataset]
     return _written(folder, "synthetic_config.json", asdict(config), lambda: write_synthetic(folder, config))
 
@@ -247,10 +257,16 @@ def _written(folder: Path, stamp_name: str, made: dict[str, Any], write: Callabl
     return folder
 
 
-def _write_rolled(source: Path, folder: Path) -> None:
-    """``source`` with its colour registered to depth as ``recon run`` would, every frame rolled, as a TUM folder."""
+def _write_stressed(source: Path, folder: Path, stress: str) -> None:
+    """``source`` with its colour registered to depth as ``recon run`` would, every frame stressed (``STRESSES``),
+    as a TUM folder."""
     sequence, _ = apply_color_registration(open_sequence(source), InputConfig())
-    convert_sequence(rolled_sequence(sequence, roll_schedule(len(sequence), **ROLL_SCHEDULE)), folder, "tum")
+    settings = STRESSES[stress]
+    if stress == "rolled":
+        stressed = rolled_sequence(sequence, roll_schedule(len(sequence), **settings))
+    else:
+        stressed = motion_blurred_sequence(sequence, **settings)
+    convert_sequence(stressed, folder, "tum")
 
 
 def _references(dataset: str, sequence: Path, out: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -480,10 +496,10 @@ def main(argv: list[str] | None = None) -> int:
         "git_head": git_head(),
         "load_average_start": os.getloadavg(),
         "synthetic": {d: asdict(SYNTHETIC[d]) for d in datasets if d in SYNTHETIC},
-        "rolled": {d: {"source": ROLLED[d], **ROLL_SCHEDULE} for d in datasets if d in ROLLED},
+        "stressed": {d: {"source": STRESSED[d][0], **STRESSES[STRESSED[d][1]]} for d in datasets if d in STRESSED},
     }
     folders = {d: _sequence_folder(d, args.data, out) for d in datasets}
-    plan = plan_runs({d: len(open_sequence(folders[d])) for d in datasets}, args.steps, {*REAL, *ROLLED})
+    plan = plan_runs({d: len(open_sequence(folders[d])) for d in datasets}, args.steps, {*REAL, *STRESSED})
     rows: list[Row] = []
     references: dict[str, dict[str, np.ndarray]] = {}
     try:

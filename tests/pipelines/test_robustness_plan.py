@@ -1,6 +1,6 @@
 """pipelines/robustness/run.py's pure parts: the subsampling plan, the ATE ratios, the trust findings, the table.
 
-Nothing here runs recon: rows are built by hand.
+Nothing here runs recon: rows are built by hand (a stressed set is written from a short real recording).
 """
 
 from __future__ import annotations
@@ -84,10 +84,10 @@ def test_set_needs_a_variant_name(rb) -> None:
     assert rb.parse_args(["--out", "x"]).variant == "default"
 
 
-def test_a_rolled_set_is_subsampled_and_measured_against_its_upright_recording(rb) -> None:
-    rolled = "7scenes-redkitchen-rolled"
+@pytest.mark.parametrize("rolled", ["7scenes-redkitchen-rolled", "7scenes-redkitchen-blurred"])
+def test_a_stressed_set_is_subsampled_and_measured_against_its_recording(rb, rolled) -> None:
     assert rolled in rb.DATASETS and rolled in rb.QUICK_SKIP
-    plan = rb.plan_runs({rolled: 1000}, (5,), {*rb.REAL, *rb.ROLLED})
+    plan = rb.plan_runs({rolled: 1000}, (5,), {*rb.REAL, *rb.STRESSED})
     assert [(p.step, p.frames) for p in plan] == [(1, 1000), (5, 200)]
     rows = [_row(rb, "7scenes-redkitchen", 1, 2.5, True), _row(rb, rolled, 1, 10.0, True)]
     rb.set_ratios(rows)
@@ -108,3 +108,24 @@ def test_a_written_set_is_kept_while_its_stamp_matches_and_rewritten_when_not(rb
     assert len(writes) == 1
     rb._written(folder, "made.json", {"angle": 30}, write)
     assert len(writes) == 2 and (folder / "frame").read_text() == "1"
+
+
+def test_a_blurred_set_is_written_with_the_recordings_depth_and_poses_and_softer_colour(
+    rb, shared_data, tmp_path
+) -> None:
+    import cv2
+    import numpy as np
+
+    from recon.io import open_sequence
+
+    folder = rb._sequence_folder("tum-fr1-desk-9-blurred", shared_data, tmp_path)
+    blurred, recorded = open_sequence(folder), open_sequence(shared_data / "tum-fr1-desk-9")
+    assert len(blurred) == len(recorded)
+    assert np.allclose(blurred.ground_truth.poses, recorded.ground_truth.poses, atol=1e-4)
+    a, b = blurred[4], recorded[4]
+    assert np.abs(a.depth - b.depth).max() < 1e-3
+
+    def sharpness(color: np.ndarray) -> float:
+        return float(cv2.Laplacian(cv2.cvtColor(color, cv2.COLOR_RGB2GRAY), cv2.CV_64F).var())
+
+    assert sharpness(a.color) < 0.7 * sharpness(b.color)
