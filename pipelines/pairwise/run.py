@@ -30,6 +30,7 @@ from recon.model.precision import cpu_summary, precision_report
 from recon.pairwise import make_method
 from recon.pairwise.evaluation import PairsEvaluation, evaluate_pairs, format_summary_table
 from recon.stages.prepare import apply_color_registration
+from recon.synthetic import motion_blurred_sequence
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
@@ -110,6 +111,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--hard", action="store_true", help="the hard pairs: gaps 20 / 40 / 60, each also rolled (HARD_SETS)"
     )
     parser.add_argument(
+        "--blur",
+        type=float,
+        default=0.0,
+        help="motion-blur every frame along its camera's motion over this many frames (recon.synthetic)",
+    )
+    parser.add_argument(
         "--color-registration", default="auto", help="as recon run's input.color_registration (auto, off, numbers)"
     )
     return parser.parse_args(argv)
@@ -152,6 +159,8 @@ def run_dataset(
     sequence, registration = apply_color_registration(
         recon.open_sequence(path), InputConfig(color_registration=args.color_registration)
     )
+    if args.blur > 0:  # along the full-rate motion, before any selection
+        sequence = motion_blurred_sequence(sequence, streak_frames=args.blur)
     if frames is not None:
         sequence = sequence.select(frames)
     results: dict[str, Any] = {
@@ -160,6 +169,7 @@ def run_dataset(
         "gap": gap,
         "stride": stride,
         "roll_deg": roll,
+        "blur_streak_frames": args.blur,
         "color_registration": registration,
         "rows": {},
     }
@@ -181,11 +191,12 @@ def run_dataset(
 
 def _plans(args: argparse.Namespace) -> list[tuple[str, str, range | None, tuple[int, int, float] | None]]:
     """(label, folder, frames, (gap, stride, roll) or None for the command line's) of every set to run."""
+    blurred = f", blurred over {args.blur:g} frames" if args.blur > 0 else ""
     if not args.hard:
-        return [(label, folder, frames, None) for label, folder, frames in DATASETS]
+        return [(f"{label}{blurred}", folder, frames, None) for label, folder, frames in DATASETS]
     rolled = f", rolled +-{HARD_ROLL_DEG:.0f} deg"
     return [
-        (f"{label}, gap {gap}{rolled if roll else ''}", folder, frames, (gap, stride, roll))
+        (f"{label}, gap {gap}{rolled if roll else ''}{blurred}", folder, frames, (gap, stride, roll))
         for label, folder, frames, gaps, stride in HARD_SETS
         for gap in gaps
         for roll in (0.0, HARD_ROLL_DEG)

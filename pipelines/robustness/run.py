@@ -50,6 +50,7 @@ from recon.synthetic import (
     roll_schedule,
     rolled_sequence,
     sample_surface,
+    walkers_sequence,
     write_synthetic,
 )
 from recon.types import Trajectory
@@ -90,11 +91,14 @@ REAL: dict[str, str] = {
 STRESSES: dict[str, dict[str, float]] = {
     "rolled": {"amplitude_deg": 60.0, "period_frames": 120.0},
     "blurred": {"streak_frames": 2.0},
+    "walkers": {"frames_per_walker": 150.0, "seed": 0.0},
 }
 """Stress -> its settings. ``rolled``: every frame turned by ``roll_schedule`` (+-60 degrees, a swing every 120
 frames, up to 3.1 degrees a frame). ``blurred``: every colour image smeared by ``motion_blurred_sequence`` along the
 camera's motion over 2 frames of the recording (every 2nd frame of it: a camera twice as fast whose shutter is open
-for the whole frame interval; every 5th: five times as fast, open for 40% of it)."""
+for the whole frame interval; every 5th: five times as fast, open for 40% of it). ``walkers``: people and crates
+(``walkers_sequence``) walking across the view one after another, one for every 150 frames of the recording (at
+least one), between the camera and most of the scene."""
 
 STRESSED: dict[str, tuple[str, str]] = {f"{name}-{stress}": (name, stress) for stress in STRESSES for name in REAL}
 """Stressed dataset name -> (the real one it is made from, the stress); written into OUT/data/<name> with the colour
@@ -121,7 +125,7 @@ BASELINE = {
 """Dataset -> the dataset whose full-rate ATE its ratio is taken to (default: itself)."""
 
 DATASETS = [*REAL, *STRESSED, *SYNTHETIC]
-QUICK_SKIP = ("7scenes-redkitchen", "7scenes-redkitchen-rolled", "7scenes-redkitchen-blurred")
+QUICK_SKIP = tuple(name for name in [*REAL, *STRESSED] if name.startswith("7scenes-redkitchen"))
 DEFAULT_STEPS = (5, 10, 20)
 MIN_FRAMES = 3
 """A subsampling that leaves fewer frames than this is skipped."""
@@ -264,6 +268,9 @@ def _write_stressed(source: Path, folder: Path, stress: str) -> None:
     settings = STRESSES[stress]
     if stress == "rolled":
         stressed = rolled_sequence(sequence, roll_schedule(len(sequence), **settings))
+    elif stress == "walkers":
+        count = max(1, round(len(sequence) / settings["frames_per_walker"]))
+        stressed = walkers_sequence(sequence, count=count, seed=int(settings["seed"]))
     else:
         stressed = motion_blurred_sequence(sequence, **settings)
     convert_sequence(stressed, folder, "tum")
@@ -274,7 +281,8 @@ def _references(dataset: str, sequence: Path, out: Path, meta: dict[str, Any]) -
 
     Synthetic: the static surface the camera saw (every 4th pixel of every frame of the same camera path rendered
     without moving objects) and 200,000 samples of the whole static surface (surface.ply). Real: the vertices of
-    the mesh fused at the ground-truth poses (gt_poses.py, every frame), or none where that failed.
+    the mesh fused at the ground-truth poses (gt_poses.py, every frame), or none where that failed; a stressed copy
+    takes its recording's (``sequence`` is then that recording's folder): the walkers' ghosts are no surface.
     """
     if dataset in SYNTHETIC:
         static = replace(SYNTHETIC[dataset], moving_objects=0)
@@ -510,7 +518,9 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
             if not item.skip and item.dataset not in references:
-                references[item.dataset] = _references(item.dataset, folders[item.dataset], out, meta)
+                real = STRESSED[item.dataset][0] if item.dataset in STRESSED else item.dataset
+                source = (args.data / REAL[real]).resolve() if real in REAL else folders[item.dataset]
+                references[item.dataset] = _references(real, source, out, meta)
             row = run_one(
                 item, folders[item.dataset], args.variant, args.overrides, out, references.get(item.dataset, {})
             )

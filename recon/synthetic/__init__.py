@@ -2,7 +2,7 @@
 people and boxes walking through it. The room and its ray casting are in ``scene``, the procedural textures in
 ``texture``, the moving objects (shapes and paths) in ``moving``, the sequence (settings, camera path, depth noise,
 rendering, surface samples, writing as a TUM folder) in ``render``; stress versions of real recordings (a fast
-camera roll, motion blur) in ``stress``. The names callers use are re-exported here.
+camera roll, motion blur, people walking through) in ``stress``. The names callers use are re-exported here.
 """
 
 from recon.synthetic.moving import MovingObject, make_moving_objects
@@ -16,7 +16,7 @@ from recon.synthetic.render import (
     write_synthetic,
 )
 from recon.synthetic.scene import ROOM_SIZE, SyntheticScene, make_scene
-from recon.synthetic.stress import motion_blurred_sequence, roll_schedule, rolled_sequence
+from recon.synthetic.stress import motion_blurred_sequence, roll_schedule, rolled_sequence, walkers_sequence
 
 __all__ = [
     "DEFAULT_INTRINSICS",
@@ -33,5 +33,6 @@ __all__ = [
     "roll_schedule",
     "rolled_sequence",
     "sample_surface",
+    "walkers_sequence",
     "write_synthetic",
 ]

@@ -18,12 +18,12 @@ import numpy as np
 from recon.geometry import make_pose
 from recon.synthetic.scene import ROOM_SIZE, SyntheticScene, make_box_object
 
-__all__ = ["PATH_MARGIN", "MovingObject", "make_moving_objects"]
+__all__ = ["PATH_MARGIN", "WALKING_SPEED", "MovingObject", "make_moving_objects", "make_object_shape"]
 
 PATH_MARGIN = (0.6, 0.55)
 """Metres the objects' ellipse lies outside the camera path's along world x and y."""
 
-_SPEED = {"person": (0.7, 1.2), "box": (0.4, 0.8)}
+WALKING_SPEED = {"person": (0.7, 1.2), "box": (0.4, 0.8)}
 """Walking speed range in metres per second per kind."""
 
 
@@ -91,14 +91,20 @@ def make_moving_objects(
     for k in range(count):
         rng = np.random.default_rng([seed, 0x3071, k])
         kind = "person" if k % 2 == 0 else "box"
-        parts, materials = _person(rng) if kind == "person" else _box_shape(rng)
-        shape = make_box_object(parts, materials, seed=int(rng.integers(1, 2**31 - 1)))
+        shape = make_object_shape(kind, rng)
         crossing = n * (k + 1) / (count + 1)
         phase0 = float(np.interp(crossing, np.arange(n), camera_phase)) + np.pi + np.radians(rng.uniform(-15, 15))
-        rate = float(rng.uniform(*_SPEED[kind])) / (0.5 * (Rx + Ry)) / fps  # radians of phase per frame
+        rate = float(rng.uniform(*WALKING_SPEED[kind])) / (0.5 * (Rx + Ry)) / fps  # radians of phase per frame
         phase = phase0 - rate * (np.arange(n) - crossing)
         objects.append(MovingObject(kind, shape, np.stack([_pose_on_ellipse(Rx, Ry, float(p)) for p in phase])))
     return objects
+
+
+def make_object_shape(kind: str, rng: np.random.Generator) -> SyntheticScene:
+    """A ``person`` (1.6-1.85 m) or a ``box`` (a crate on wheels) drawn from ``rng``, in its own frame: metres, z up,
+    origin on the floor under its centre, facing +x."""
+    parts, materials = _person(rng) if kind == "person" else _box_shape(rng)
+    return make_box_object(parts, materials, seed=int(rng.integers(1, 2**31 - 1)))
 
 
 def _pose_on_ellipse(Rx: float, Ry: float, phi: float) -> np.ndarray:

@@ -84,7 +84,9 @@ def test_set_needs_a_variant_name(rb) -> None:
     assert rb.parse_args(["--out", "x"]).variant == "default"
 
 
-@pytest.mark.parametrize("rolled", ["7scenes-redkitchen-rolled", "7scenes-redkitchen-blurred"])
+@pytest.mark.parametrize(
+    "rolled", ["7scenes-redkitchen-rolled", "7scenes-redkitchen-blurred", "7scenes-redkitchen-walkers"]
+)
 def test_a_stressed_set_is_subsampled_and_measured_against_its_recording(rb, rolled) -> None:
     assert rolled in rb.DATASETS and rolled in rb.QUICK_SKIP
     plan = rb.plan_runs({rolled: 1000}, (5,), {*rb.REAL, *rb.STRESSED})
@@ -129,3 +131,18 @@ def test_a_blurred_set_is_written_with_the_recordings_depth_and_poses_and_softer
         return float(cv2.Laplacian(cv2.cvtColor(color, cv2.COLOR_RGB2GRAY), cv2.CV_64F).var())
 
     assert sharpness(a.color) < 0.7 * sharpness(b.color)
+
+
+def test_a_walkers_set_is_written_with_someone_nearer_than_the_recorded_surface(rb, shared_data, tmp_path) -> None:
+    import numpy as np
+
+    from recon.io import open_sequence
+
+    walked = open_sequence(rb._sequence_folder("tum-fr1-desk-9-walkers", shared_data, tmp_path))
+    recorded = open_sequence(shared_data / "tum-fr1-desk-9")
+    assert np.allclose(walked.ground_truth.poses, recorded.ground_truth.poses, atol=1e-4)
+    # One walker for 9 frames, crossing the view at frame 4: there it stands nearer than the desk behind it.
+    a, b = walked[4], recorded[4]
+    changed = np.abs(a.depth - b.depth) > 1e-3
+    assert changed.mean() > 0.01
+    assert np.all(a.depth[changed & (b.depth > 0)] < b.depth[changed & (b.depth > 0)])

@@ -15,8 +15,9 @@ from recon.synthetic import (
     render_sequence,
     roll_schedule,
     rolled_sequence,
+    walkers_sequence,
 )
-from recon.types import Intrinsics, Sequence, Trajectory
+from recon.types import Frame, Intrinsics, Sequence, Trajectory
 
 ANGLES = np.array([0.0, 35.0, -50.0])
 
@@ -141,3 +142,69 @@ def test_no_streak_keeps_the_images_and_blur_needs_every_frames_pose() -> None:
         motion_blurred_sequence(no_pose)
     with pytest.raises(ValueError, match="streak_frames"):
         motion_blurred_sequence(sequence, streak_frames=-1.0)
+
+
+PILLAR = slice(20, 36)
+"""Columns of a pillar 0.5 m from the camera, in front of a wall 4 m away."""
+
+
+def _wall_and_pillar(n_frames: int = 121) -> Sequence:
+    """A camera at 30 fps looking at a textured wall 4 m away with a pillar 0.5 m away (a hole in its depth at rows
+    50-52, columns 26-28), sliding 1 cm a frame sideways; 160 x 120 pixels, fx 200."""
+    rng = np.random.default_rng(3)
+    color = rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    depth = np.full((120, 160), 4.0, dtype=np.float32)
+    depth[:, PILLAR] = 0.5
+    depth[50:53, 26:29] = 0.0
+    poses = np.stack([make_pose(np.eye(3), np.array([0.01 * i, 0.0, 0.0])) for i in range(n_frames)])
+    times = np.arange(n_frames) / 30.0
+    return Sequence(
+        name="wall",
+        format="test",
+        intrinsics=Intrinsics(200.0, 200.0, 79.5, 59.5, 160, 120),
+        timestamps=times,
+        load=lambda i: (color.copy(), depth.copy()),
+        ground_truth=Trajectory(times, poses),
+    )
+
+
+def _drawn(walked: Frame, recorded: Frame) -> np.ndarray:
+    return np.any(walked.color != recorded.color, axis=2) | (walked.depth != recorded.depth)
+
+
+def test_a_walker_crosses_the_view_in_front_of_the_wall_behind_the_pillar_at_walking_speed() -> None:
+    recorded = _wall_and_pillar()
+    walked = walkers_sequence(recorded, count=1, seed=0)
+    crossing = walked[60]
+    drawn = _drawn(crossing, recorded[60])
+    assert drawn.mean() > 0.03
+    # Between the camera and the wall, at 50-80% of the median depth (4 m), never in front of the pillar nor in
+    # the hole in its depth.
+    assert np.all((crossing.depth[drawn] > 0.5 * 4.0 - 0.3) & (crossing.depth[drawn] < 0.8 * 4.0 + 0.3))
+    behind = 0
+    for i in range(0, 121, 4):
+        drawn = _drawn(walked[i], recorded[i])
+        assert not drawn[:, PILLAR].any()
+        behind += bool(drawn[:, : PILLAR.start].any() and drawn[:, PILLAR.stop :].any())
+    assert behind  # it did pass behind the pillar: seen on both sides of it at once
+    # It walks: its points (world frame) move sideways at a walking speed over the 10 frames (1/3 s) around frame 60.
+    centres = []
+    for i in (55, 65):
+        frame = walked[i]
+        points, _ = backproject(np.where(_drawn(frame, recorded[i]), frame.depth, 0.0), frame.intrinsics)
+        centres.append(np.median(transform_points(frame.T_world_cam, points), axis=0))
+    speed = np.linalg.norm(centres[1] - centres[0]) / (10 / 30.0)
+    assert 0.5 < speed < 1.4
+    assert abs(centres[1][1] - centres[0][1]) < 0.05  # level: it walks, it does not climb
+    # Two seconds before, it is out of view; the camera's ground truth is the recording's.
+    assert not _drawn(walked[0], recorded[0]).any()
+    assert np.allclose(walked.ground_truth.poses, recorded.ground_truth.poses)
+
+
+def test_walkers_are_drawn_the_same_for_a_seed_and_need_every_frames_pose() -> None:
+    recorded = _wall_and_pillar()
+    a, b = walkers_sequence(recorded, count=2, seed=4)[40], walkers_sequence(recorded, count=2, seed=4)[40]
+    assert np.array_equal(a.color, b.color) and np.array_equal(a.depth, b.depth)
+    bare = Sequence("bare", "test", recorded.intrinsics, recorded.timestamps, recorded.load)
+    with pytest.raises(ValueError, match="bare: drawing walkers needs a ground-truth pose for every frame"):
+        walkers_sequence(bare)
