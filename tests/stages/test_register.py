@@ -242,6 +242,44 @@ def test_the_model_tracks_a_near_guess_and_rejects_a_far_one(
     assert tracker.volume.frames_integrated == 2
 
 
+def _occluded(frame: Frame, rows: slice, cols: slice) -> Frame:
+    """``frame`` with a grey board 0.6 m from the camera over ``rows`` x ``cols`` (someone walking by)."""
+    color, depth = frame.color.copy(), frame.depth.copy()
+    color[rows, cols], depth[rows, cols] = 128, 0.6
+    return replace(frame, color=color, depth=depth)
+
+
+def test_the_model_tracks_past_someone_in_front_of_it_and_leaves_them_out_of_the_model(
+    pair: tuple[Frame, Frame, np.ndarray],
+) -> None:
+    """A board 0.6 m from the camera over a fifth of the image (the room 1-4 m away): tracked
+    within 2 cm and 0.3 deg (a model of one frame, that much of the frame's constraints gone), and the model seen from
+    there afterwards still holds the room behind the board, not the board;
+    over most of the frame it is a bad guess rather than a passer-by, and tracking refuses the frame as before."""
+    frame_a, frame_b, truth = pair
+    config = RegisterConfig()
+    config.tracking.width = 320
+    tracker = ModelTracker(config)
+    tracker.restart(frame_a)
+    rows, cols = slice(60, 180), slice(60, 188)
+    occluded = _occluded(frame_b, rows, cols)
+    tracked = tracker.track(occluded, perturbed(truth, 0.02, 1.0))
+    assert tracked is not None
+    metres, degrees = pose_error(tracked, truth)
+    assert metres < 0.02 and degrees < 0.3
+    assert tracker.volume is not None
+    _, model_depth = tracker.volume.ray_cast(truth, frame_b.intrinsics, occluded.depth, 1.0)
+    behind, room = model_depth[rows, cols], frame_b.depth[rows, cols]
+    seen = (behind > 0) & (room > 0)
+    assert seen.mean() > 0.5  # the room frame a saw behind it
+    # The board is left out where the model held the room behind it (where it held nothing yet, as where frame a saw
+    # nothing, a board is a new surface like any other): fused whole, it would cover nine tenths of its pixels.
+    assert np.mean(np.abs(behind - 0.6) < 0.1) < 0.4
+    crowded = ModelTracker(config)
+    crowded.restart(frame_a)
+    assert crowded.track(_occluded(frame_b, slice(0, 240), slice(0, 200)), perturbed(truth, 0.02, 1.0)) is None
+
+
 def test_the_tracking_odometry_runs_its_own_iterations(pair: tuple[Frame, Frame, np.ndarray]) -> None:
     """``tracking.iterations`` reaches the odometry against the model: the near guess that the default iterations
     track is refused after a single Gauss-Newton step (not converged), and nothing is fused."""

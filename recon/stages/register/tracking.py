@@ -20,6 +20,14 @@ logger = logging.getLogger(__name__)
 _MODEL_MIN_COVERAGE = 0.5
 """Frame-to-model tracking needs the model's ray cast to cover this fraction of the frame's valid depth."""
 
+_OCCLUDER_MARGIN_M = 0.1
+"""A frame pixel this much nearer than the model's surface there sees something the model does not hold (a person
+walking by, before the room): it is left out of the tracking and of the model."""
+
+_MAX_OCCLUDER_SHARE = 0.4
+"""More of the frame's valid depth than this in front of the model is a bad guess, not someone walking by: the
+frame is tracked whole, as without the rule."""
+
 
 class ModelTracker:
     """Frame-to-model tracking (``register.tracking``): a TSDF (``recon.tsdf.TsdfVolume``) of the frames
@@ -27,13 +35,16 @@ class ModelTracker:
 
     ``pose`` is the last keyframe's pose in that frame. Frames are fused and ray cast at
     ``tracking.width`` and tracked by ``refine_pose`` with ``tracking.method`` and the tighter
-    ``tracking.depth_outlier``. Only accepted poses are fused, so a wrong pose never enters the model.
+    ``tracking.depth_outlier``. Only accepted poses are fused, so a wrong pose never enters the model; what is in
+    front of the model's surface (``_without_occluders``: a person walking by) is neither tracked nor fused.
     """
 
     def __init__(self, config: RegisterConfig) -> None:
         self.config = config
         self.volume: TsdfVolume | None = None
         self.pose = np.eye(4)
+        self.last_view: np.ndarray | None = None
+        """The model's depth as the last tracked frame saw it (its ray cast): what lies behind a passer-by."""
         self.colored = uses_color(config.tracking.method)
         """Whether the model stores colour: only where ``tracking.method`` reads it."""
 
@@ -51,6 +62,7 @@ class ModelTracker:
         self.pose = np.eye(4)
         color, depth, intr = self._view(frame)
         self.volume.integrate(color, depth, self.pose, intr)
+        self.last_view = depth
 
     def track(self, frame: Frame, T_model_guess: np.ndarray) -> np.ndarray | None:
         """``frame``'s pose in the model frame, tracked against the model ray cast at ``T_model_guess``, and fused;
@@ -60,10 +72,15 @@ class ModelTracker:
         cfg = self.config
         color, depth, intr = self._view(frame)
         weight = min(cfg.tracking.weight_threshold, float(self.volume.frames_integrated))
-        model_color, model_depth = self.volume.ray_cast(T_model_guess, intr, depth, weight)
+        # The cast only reaches the blocks near the frustum's depth: behind someone in front of the room, the room is
+        # where the last frame's view of the model had it.
+        frustum = depth if self.last_view is None else _behind_occluders(depth, self.last_view)
+        model_color, model_depth = self.volume.ray_cast(T_model_guess, intr, frustum, weight)
+        self.last_view = model_depth
         # The fitness counts the frame's pixels with a match; the model's view may cover less of the frame (parts
         # not yet fused), which lowers the fitness a correct pose reaches in proportion.
-        coverage = min(1.0, np.count_nonzero(model_depth) / max(np.count_nonzero(depth), 1))
+        depth = _without_occluders(depth, model_depth)
+        coverage = np.count_nonzero((model_depth > 0) & (depth > 0)) / max(np.count_nonzero(depth), 1)
         if coverage < _MODEL_MIN_COVERAGE:
             logger.debug("frame %d: frame-to-model tracking not used: model coverage %.2f", frame.index, coverage)
             return None
@@ -90,6 +107,26 @@ class ModelTracker:
         """(colour, depth, intrinsics) of ``frame`` at the tracking's resolution (``subsample_frame``)."""
         cfg = self.config
         return subsample_frame(frame, min(1.0, cfg.tracking.width / frame.depth.shape[1]), cfg.refine.depth_max)
+
+
+def _behind_occluders(depth: np.ndarray, last_view: np.ndarray) -> np.ndarray:
+    """``depth`` (H, W) metres where ``last_view`` (the model's depth at the last frame, nearly the same view) is not
+    farther by more than ``_OCCLUDER_MARGIN_M``; ``last_view`` where it is (the room behind someone walking by)."""
+    behind = last_view > np.where(depth > 0, depth, np.inf) + _OCCLUDER_MARGIN_M
+    return np.where(behind, last_view, depth).astype(depth.dtype)
+
+
+def _without_occluders(depth: np.ndarray, model_depth: np.ndarray) -> np.ndarray:
+    """``depth`` (H, W) metres with the pixels in front of the model's ray cast ``model_depth`` (same view; 0 where
+    empty) by more than ``_OCCLUDER_MARGIN_M`` set to 0, unless they are more than ``_MAX_OCCLUDER_SHARE`` of it.
+
+    Someone walking between the camera and the room covers the room the model holds; tracked whole, those pixels
+    have no match, lower the fitness below its threshold and send the frame to the pairwise methods, which may
+    follow the walker (and fused, they would leave a ghost in the model)."""
+    occluding = (depth > 0) & (model_depth > 0) & (depth < model_depth - _OCCLUDER_MARGIN_M)
+    if not occluding.any() or occluding.sum() > _MAX_OCCLUDER_SHARE * np.count_nonzero(depth):
+        return depth
+    return np.where(occluding, 0.0, depth).astype(depth.dtype)
 
 
 def track_between(
