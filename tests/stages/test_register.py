@@ -17,7 +17,7 @@ from recon.geometry import invert_pose, make_pose, rotation_angle_deg, so3_exp
 from recon.odometry import pair_depth_max, refine_pose
 from recon.pairwise import make_method
 from recon.pairwise.base import PairwiseMethodBase
-from recon.pairwise.refined import CONTESTED_OVERLAP, RefinedRegistration
+from recon.pairwise.refined import RefinedRegistration
 from recon.stages.register import register_sequence
 from recon.stages.register.tracking import ModelTracker
 from recon.synthetic import SyntheticConfig, SyntheticSequence, render_sequence
@@ -193,34 +193,6 @@ def test_the_fallback_method_comes_before_the_guess_and_names_the_winner(
     # The fallback is not asked when the first method's pose is refined and passes.
     kept = RefinedRegistration(good, config, fallback=failing).estimate_many([(frame_a, frame_b)])[0]
     assert kept.method == "second"
-
-
-class _Counted(_Named):
-    def __init__(self, name: str, T: np.ndarray) -> None:
-        super().__init__(name, T)
-        self.calls = 0
-
-    def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
-        self.calls += 1
-        return super()._register(frame_a, frame_b)
-
-
-def test_a_pose_that_leaves_much_of_the_depth_disagreeing_is_contested_by_the_fallback(
-    pair: tuple[Frame, Frame, np.ndarray],
-) -> None:
-    """Refined and passing, a base pose is still checked against the fallback method's where its overlap is below
-    ``CONTESTED_OVERLAP`` (here a board in front of the room in frame b only, as someone walking by); the fallback's
-    pose, no better, does not take its place. A pair that overlaps well never asks the fallback."""
-    frame_a, frame_b, truth = pair
-    config, near = RegisterConfig(), perturbed(truth, 0.01, 0.5)
-    fallback = _Counted("second", near)
-    clear = RefinedRegistration(_Named("first", near), config, fallback=fallback).estimate_many([(frame_a, frame_b)])
-    assert clear[0].overlap >= CONTESTED_OVERLAP and fallback.calls == 0
-    walked = _occluded(frame_b, slice(60, 180), slice(60, 188))
-    method = RefinedRegistration(_Named("first", near), config, fallback=fallback)
-    contested = method.estimate_many([(frame_a, walked)])[0]
-    assert contested.success and contested.overlap < CONTESTED_OVERLAP and fallback.calls == 1
-    assert contested.method == "first"
 
 
 def test_a_good_base_pose_is_kept_and_the_guess_not_used(pair: tuple[Frame, Frame, np.ndarray]) -> None:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import logging
 from dataclasses import replace
 
-import cv2
 import numpy as np
 
 from recon.config import RegisterConfig, uses_color
@@ -24,9 +23,6 @@ _MODEL_MIN_COVERAGE = 0.5
 _OCCLUDER_MARGIN_M = 0.1
 """A frame pixel this much nearer than the model's surface there sees something the model does not hold (a person
 walking by, before the room): it is left out of the tracking and of the model."""
-
-_OCCLUDER_GROW_PX = 3
-"""Pixels (at ``tracking.width``, 160: about 12 of a 640-pixel frame) around an occluder left out with it."""
 
 _MAX_OCCLUDER_SHARE = 0.4
 """More of the frame's valid depth than this in front of the model is a bad guess, not someone walking by: the
@@ -130,9 +126,7 @@ def _without_occluders(depth: np.ndarray, model_depth: np.ndarray) -> np.ndarray
     occluding = (depth > 0) & (model_depth > 0) & (depth < model_depth - _OCCLUDER_MARGIN_M)
     if not occluding.any() or occluding.sum() > _MAX_OCCLUDER_SHARE * np.count_nonzero(depth):
         return depth
-    # Grown by a few pixels: the rest of a walker, where the model has no surface behind them yet, goes with them.
-    grown = cv2.dilate(occluding.astype(np.uint8), np.ones((2 * _OCCLUDER_GROW_PX + 1,) * 2, np.uint8)) > 0
-    return np.where(grown, 0.0, depth).astype(depth.dtype)
+    return np.where(occluding, 0.0, depth).astype(depth.dtype)
 
 
 def track_between(
