@@ -24,15 +24,6 @@ from recon.types import Frame, PairResult
 
 __all__ = ["EdgeEstimate", "RefinedRegistration", "edge_information"]
 
-CONTESTED_OVERLAP = 0.85
-"""A base pose refined and passing with a depth overlap below this is contested: the fallback method's pose is refined
-and checked too. A static scene's correct pairs overlap by 0.87-0.96 (SUN3D, 5 frames apart); where someone walks
-through the view the method may follow them (learned correspondences on a walker's texture), and the pose that
-follows the room agrees with more of the depth (0.72-0.74 against 0.64-0.68, SUN3D with a walker on 13-15% of it)."""
-
-CONTEST_MARGIN = 0.03
-"""A contested base pose gives way only to a fallback pose whose overlap is higher by this much (not to noise)."""
-
 
 def edge_information(points_i: np.ndarray, points_j: np.ndarray, T_i_j: np.ndarray, sigma: float) -> np.ndarray:
     """(6, 6) information of ``T_i_j`` (rotation, translation; left perturbation) with translation sigma ``sigma``.
@@ -122,9 +113,7 @@ class RefinedRegistration(PairwiseMethodBase):
         A method's pose is refined within the tight ``refine.max_*`` bounds (it should already be close), or, with
         ``refine.wide``, by as much as the refinement goes when the pose after it passes the geometric check (else
         the unrefined pose is checked). Where the base pose is not both refined and passing, the fallback method's
-        pose (when there is one) is tried the same way and wins when it does better; where it is but its overlap is
-        below ``CONTESTED_OVERLAP``, the fallback's wins only when refined, passing and overlapping by
-        ``CONTEST_MARGIN`` more (someone walking through the view). Where that fails too and a guess
+        pose (when there is one) is tried the same way and wins when it does better. Where that fails too and a guess
         is given, the guess is refined within the looser ``refine.guess_max_*`` bounds (a motion guess can be several
         centimetres off) and, when accepted and it passes the check, used instead (``fallback``).
         """
@@ -133,15 +122,11 @@ class RefinedRegistration(PairwiseMethodBase):
         first = self._attempt(frame_a, frame_b, base.T_a_b if base.success else None, False)
         first.method, first.confidence = getattr(self.base, "name", "method"), float(base.confidence)
         best, second, again = first, None, None
-        sure = first.passed and first.refined
-        if self.fallback is not None and (not sure or first.overlap < CONTESTED_OVERLAP):
+        if self.fallback is not None and not (first.passed and first.refined):
             other = register_many(self.fallback, [(frame_a, frame_b)])[0]
             again = self._attempt(frame_a, frame_b, other.T_a_b if other.success else None, False)
             again.method, again.confidence = getattr(self.fallback, "name", "fallback"), float(other.confidence)
-            if sure:
-                if again.passed and again.refined and again.overlap > first.overlap + CONTEST_MARGIN:
-                    best = again
-            elif again.passed and (again.refined or not first.passed):
+            if again.passed and (again.refined or not first.passed):
                 best = again
         if guess is not None and cfg.refine.enabled and not (best.passed and best.refined):
             second = self._attempt(frame_a, frame_b, guess, True)
