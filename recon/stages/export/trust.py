@@ -8,7 +8,9 @@ A reconstruction whose registration failed quietly still produces a mesh and a t
 - segments: tracking lost for good at least once (only the largest segment is reconstructed);
 - frames reconstructed: the share of the recording in that segment;
 - depth scale: the scale of the trajectory's translations that the frames' own depth agrees with (about 1 for a
-  metric trajectory; ``recon.evaluate.trajectory_depth_scale``).
+  metric trajectory; ``recon.evaluate.trajectory_depth_scale``);
+- moving depth: the share of the frames' depth that other registered frames see through (``recon.dynamic``):
+  people walking through much of the view, whom pairwise registration may follow (or poses that disagree).
 
 The limits are wide enough that every full-rate shared sequence passes (bridged 0, pass rate 1, one segment,
 depth scale 0.96-1.11 on the benchmark's sets) and tight enough that the failures seen on keyframe-only and crowded
@@ -35,6 +37,9 @@ class TrustLimits:
     min_frames_reconstructed: float = 0.9
     max_depth_scale_error: float = 0.2
     """|depth scale - 1| beyond this flags a trajectory too long or too short for its depth."""
+    max_moving_depth_share: float = 0.15
+    """More moving depth than this flags the run: the shared recordings show 0.00-0.08 at full rate and up to 0.12
+    subsampled; a walker through a SUN3D clip 0.15-0.41, with the poses 3-21 cm off."""
 
 
 def assess_trust(report: dict[str, Any], limits: TrustLimits | None = None) -> dict[str, Any]:
@@ -42,7 +47,7 @@ def assess_trust(report: dict[str, Any], limits: TrustLimits | None = None) -> d
 
     Returns ``trusted`` (bool), ``reasons`` (one plain sentence per failed signal, empty when trusted) and the
     signals themselves: ``bridged_share``, ``check_pass_rate``, ``segments``, ``frames_reconstructed``,
-    ``depth_scale`` (None where not measured).
+    ``depth_scale``, ``moving_depth_share`` (None where not measured).
     """
     limits = limits if limits is not None else TrustLimits()
     summary = report.get("summary", {})
@@ -59,6 +64,7 @@ def assess_trust(report: dict[str, Any], limits: TrustLimits | None = None) -> d
         "segments": int(summary.get("segments", 1)),
         "frames_reconstructed": int(summary.get("frames_reconstructed", 0)) / frames if frames else None,
         "depth_scale": depth.get("estimate_scale"),
+        "moving_depth_share": summary.get("moving_depth_share"),
     }
     reasons = _reasons(signals, bridged, pairs, limits)
     return {"trusted": not reasons, "reasons": reasons, **signals}
@@ -81,4 +87,7 @@ def _reasons(signals: dict[str, Any], bridged: int, pairs: int, limits: TrustLim
     scale = signals["depth_scale"]
     if scale is not None and abs(scale - 1.0) > limits.max_depth_scale_error:
         out.append(f"the frames' depth says the trajectory is {scale:.2f}x its true size")
+    moving = signals["moving_depth_share"]
+    if moving is not None and moving > limits.max_moving_depth_share:
+        out.append(f"{moving:.0%} of the depth moved between frames: the poses may have followed something moving")
     return out
