@@ -152,9 +152,9 @@ def walkers_sequence(
     """
     poses = _frame_poses(sequence, "drawing walkers")
     crossings = [min(len(poses) - 1, int(len(poses) * (k + 1) / (count + 1))) for k in range(count)]
-    distances = [_median_depth(load_depth) for load_depth in (sequence.load(c)[1] for c in crossings)]
+    medians = [_median_depth(sequence.load(c)[1]) for c in crossings]
     timestamps = np.asarray(sequence.timestamps, dtype=np.float64)
-    paths = _walker_paths(poses, timestamps, crossings, distances, seed, depth_share)
+    paths = _walker_paths(poses, timestamps, crossings, medians, seed, depth_share)
     load, intrinsics = sequence.load, sequence.intrinsics
 
     def walked(i: int) -> tuple[np.ndarray, np.ndarray]:
