@@ -519,8 +519,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             if not item.skip and item.dataset not in references:
                 real = STRESSED[item.dataset][0] if item.dataset in STRESSED else item.dataset
-                source = (args.data / REAL[real]).resolve() if real in REAL else folders[item.dataset]
-                references[item.dataset] = _references(real, source, out, meta)
+                references[item.dataset] = _references(real, _sequence_folder(real, args.data, out), out, meta)
             row = run_one(
                 item, folders[item.dataset], args.variant, args.overrides, out, references.get(item.dataset, {})
             )

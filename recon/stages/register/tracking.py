@@ -68,18 +68,18 @@ class ModelTracker:
         """``frame``'s pose in the model frame, tracked against the model ray cast at ``T_model_guess``, and fused;
         None (nothing fused) when the cast covers too little of the frame or the odometry is not accepted
         (``refine_pose``'s fitness and ``refine.max_*`` bounds)."""
-        assert self.volume is not None
+        assert self.volume is not None and self.last_view is not None
         cfg = self.config
         color, depth, intr = self._view(frame)
         weight = min(cfg.tracking.weight_threshold, float(self.volume.frames_integrated))
         # The cast only reaches the blocks near the frustum's depth: behind someone in front of the room, the room is
         # where the last frame's view of the model had it.
-        frustum = depth if self.last_view is None else _behind_occluders(depth, self.last_view)
+        frustum = _behind_occluders(depth, self.last_view)
         model_color, model_depth = self.volume.ray_cast(T_model_guess, intr, frustum, weight)
         self.last_view = model_depth
+        depth = _without_occluders(depth, model_depth)
         # The fitness counts the frame's pixels with a match; the model's view may cover less of the frame (parts
         # not yet fused), which lowers the fitness a correct pose reaches in proportion.
-        depth = _without_occluders(depth, model_depth)
         coverage = np.count_nonzero((model_depth > 0) & (depth > 0)) / max(np.count_nonzero(depth), 1)
         if coverage < _MODEL_MIN_COVERAGE:
             logger.debug("frame %d: frame-to-model tracking not used: model coverage %.2f", frame.index, coverage)
