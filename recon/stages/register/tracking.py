@@ -80,7 +80,7 @@ class ModelTracker:
         depth = _without_occluders(depth, model_depth)
         # The fitness counts the frame's pixels with a match; the model's view may cover less of the frame (parts
         # not yet fused), which lowers the fitness a correct pose reaches in proportion.
-        coverage = np.count_nonzero((model_depth > 0) & (depth > 0)) / max(np.count_nonzero(depth), 1)
+        coverage = min(1.0, np.count_nonzero(model_depth) / max(np.count_nonzero(depth), 1))
         if coverage < _MODEL_MIN_COVERAGE:
             logger.debug("frame %d: frame-to-model tracking not used: model coverage %.2f", frame.index, coverage)
             return None
