@@ -194,14 +194,14 @@ def _adapt(
     model = _initial_model(mcfg, init_checkpoint, tcfg.seed)
     inputs = ModelInputs([sequence], mcfg.image_height, mcfg.image_width, limit=tcfg.cache_frames)
     init = str(init_checkpoint) if init_checkpoint is not None else "random-init"
+    check = GeometricCheck(config.register.check)
     budget, reason = float("inf"), ""
     if tcfg.budget > 0:
-        budget, reason = _budget(sequence, config, model, inputs, mcfg, time.perf_counter() - start)
+        budget, reason = _budget(sequence, config, model, inputs, mcfg, check, time.perf_counter() - start)
     if reason:
         logger.info("train stage: %s", reason)
         seconds = time.perf_counter() - start
         return AdaptResult("", init, 0, seconds=seconds, adopted=False, reason=reason, budget_seconds=budget)
-    check = GeometricCheck(config.register.check)
     min_steps = min(tcfg.min_steps, tcfg.steps)
     gap, gap_pass = overlapping_gap(model, sequence, inputs, tcfg, check, mcfg.seed)
     pairs = evaluation_pairs(len(sequence), gap, tcfg.val_pairs)
@@ -252,26 +252,49 @@ def _adapt(
 
 
 def _budget(
-    sequence: Sequence, config: Config, model: RegistrationModel, inputs: ModelInputs, mcfg: ModelConfig, spent: float
+    sequence: Sequence,
+    config: Config,
+    model: RegistrationModel,
+    inputs: ModelInputs,
+    mcfg: ModelConfig,
+    check: GeometricCheck,
+    spent: float,
 ) -> tuple[float, str]:
     """(the stage's budget in seconds, why it does not train ('' when it does)) after ``spent`` seconds.
 
-    It does not train when what is left of the budget buys fewer than ``train.min_steps`` steps of one timed step
-    (the step not timed when nothing is left, its backward pass not when its forward pass alone is too long).
+    It does not train when what is left of the budget cannot pay for ``train.min_steps`` steps of one timed step
+    (the step not timed when nothing is left, its backward pass not when its forward pass alone is too long) and for
+    the test-time pairs that adopting them needs: one gap's probes (``overlapping_gap``) and the held-back pairs
+    evaluated before and after (one such pair timed). Without the pairs' share, a budget that bought the steps alone
+    spent itself on the probes and the first evaluation and then stopped after a step (the kitchen: 4 s for nothing).
     """
     tcfg = config.train
     start = time.perf_counter()
     floor = frame_floor_seconds(sequence, config.fuse)
     budget = tcfg.budget * len(sequence) * floor
     min_steps = min(tcfg.min_steps, tcfg.steps)
-    left = budget - spent - (time.perf_counter() - start)
-    step_s = math.inf
-    if left > 0:
+    # At the longest gap (fewest pairs where a short sequence leaves fewer starts than asked): a lower bound.
+    n = len(sequence)
+    pairs = len(evaluation_pairs(n, tcfg.frame_gap, _GAP_PROBES)) + 2 * len(
+        evaluation_pairs(n, tcfg.frame_gap, tcfg.val_pairs)
+    )
+
+    def left() -> float:
+        return budget - spent - (time.perf_counter() - start)
+
+    step_s = pair_s = math.inf
+    if left() > 0:
         pair = (0, min(tcfg.frame_gap, len(sequence) - 1))
-        step_s = seconds_per_step(model, inputs, pair, mcfg, tcfg, limit=left / min_steps)
-        if budget - spent - (time.perf_counter() - start) >= min_steps * step_s:
-            return budget, ""
+        step_s = seconds_per_step(model, inputs, pair, mcfg, tcfg, limit=left() / min_steps)
+        if left() >= min_steps * step_s:
+            t0 = time.perf_counter()
+            evaluate_model(model, sequence, [pair], mcfg.seed, check, inputs)
+            pair_s = time.perf_counter() - t0
+            if left() >= min_steps * step_s + pairs * pair_s:
+                return budget, ""
     steps = f"{min_steps} steps" + (f" of {step_s:.2f} s or more" if math.isfinite(step_s) else "")
+    if math.isfinite(pair_s):
+        steps += f" and {pairs} test-time pairs of {pair_s:.2f} s to choose and judge them"
     return budget, (
         f"not trained: its budget of {budget:.1f} s (train.budget {tcfg.budget} x {len(sequence)} frames x "
         f"{1000 * floor:.0f} ms to decode and fuse a frame) buys fewer than {steps}"
