@@ -215,6 +215,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "register.refine.icp.distance", icp.distance > 0, "> 0"
     yield "register.check.stride", reg.check.stride >= 1, ">= 1"
     yield "register.tracking.every", reg.tracking.every >= 1, ">= 1"
+    yield "register.tracking.fuse_every", reg.tracking.fuse_every >= 1, ">= 1"
     yield "register.tracking.width", reg.tracking.width >= 16, ">= 16"
     noise = reg.noise
     for name in ("translation", "translation_unrefined", "bridge_translation", "bridge_rotation_deg"):

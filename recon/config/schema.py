@@ -383,6 +383,10 @@ class TrackingConfig:
     """A model of fewer frames tracks and grows, but its poses are not used yet."""
     every: int = 1
     """Track and fuse every ``every``-th frame between keyframes (and every keyframe); the others are interpolated."""
+    fuse_every: int = 2
+    """Once the model is mature (``min_frames``), every ``fuse_every``-th tracked frame is fused into it (1: every
+    one). At 30 fps consecutive frames add little the model lacks, and fusing is a third of a tracked frame's time:
+    the kitchen's register stage 60-65 -> 52-53 s, ATE 2.73-2.77 against 2.77-2.84 cm."""
     width: int = 160
     """The tracking's image width (the model's ray cast, the odometry, the model's integration)."""
     iterations: list[int] = field(default_factory=lambda: [10, 10, 10, 15])

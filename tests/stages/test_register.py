@@ -291,6 +291,31 @@ def test_the_tracking_odometry_runs_its_own_iterations(pair: tuple[Frame, Frame,
         assert tracker.volume is not None and tracker.volume.frames_integrated == 1 + tracked
 
 
+def test_a_mature_model_fuses_every_fuse_every_th_tracked_frame(noisy_room: SyntheticSequence) -> None:
+    """Once mature, the model fuses every ``tracking.fuse_every``-th frame it tracks (while young, every one), and
+    the frames it does not fuse are still tracked against it (within 5 cm of the truth over 8 frames of a noisy room
+    tracked from a model of one frame; fusing every frame drifts 2-5 cm there too)."""
+    seq = noisy_room.to_sequence()
+    for fuse_every, fused in ((1, 1 + 8), (2, 1 + 4), (3, 1 + 2)):
+        tracker = ModelTracker(RegisterConfig(tracking=TrackingConfig(min_frames=1, fuse_every=fuse_every)))
+        tracker.restart(seq[0])
+        pose = np.eye(4)
+        for i in range(1, 9):
+            truth = invert_pose(noisy_room.poses[0]) @ noisy_room.poses[i]
+            tracked = tracker.track(seq[i], pose)
+            assert tracked is not None
+            assert pose_error(tracked, truth)[0] < 0.05
+            pose = tracked
+        assert tracker.volume is not None and tracker.volume.frames_integrated == fused
+    young = ModelTracker(RegisterConfig(tracking=TrackingConfig(fuse_every=2)))  # min_frames 10: fuses all 9
+    young.restart(seq[0])
+    pose = np.eye(4)
+    for i in range(1, 9):
+        pose = young.track(seq[i], pose)
+        assert pose is not None
+    assert young.volume is not None and young.volume.frames_integrated == 9
+
+
 class _Truth(PairwiseMethodBase):
     """A pairwise method that answers the true relative pose of the frames' ground truth."""
 

@@ -35,14 +35,17 @@ class ModelTracker:
 
     ``pose`` is the last keyframe's pose in that frame. Frames are fused and ray cast at
     ``tracking.width`` and tracked by ``refine_pose`` with ``tracking.method`` and the tighter
-    ``tracking.depth_outlier``. Only accepted poses are fused, so a wrong pose never enters the model; what is in
-    front of the model's surface (``_without_occluders``: a person walking by) is neither tracked nor fused.
+    ``tracking.depth_outlier``. Only accepted poses are fused (every ``tracking.fuse_every``-th once the model is
+    mature), so a wrong pose never enters the model; what is in front of the model's surface
+    (``_without_occluders``: a person walking by) is neither tracked nor fused.
     """
 
     def __init__(self, config: RegisterConfig) -> None:
         self.config = config
         self.volume: TsdfVolume | None = None
         self.pose = np.eye(4)
+        self._unfused = 0
+        """Frames tracked since the last one fused (``tracking.fuse_every``)."""
         self.last_view: np.ndarray | None = None
         """The model's depth as the last tracked frame saw it (its ray cast): what lies behind a passer-by."""
         self.colored = uses_color(config.tracking.method)
@@ -62,6 +65,7 @@ class ModelTracker:
         self.pose = np.eye(4)
         color, depth, intr = self._view(frame)
         self.volume.integrate(color, depth, self.pose, intr)
+        self._unfused = 0
         self.last_view = depth
 
     def track(self, frame: Frame, T_model_guess: np.ndarray) -> np.ndarray | None:
@@ -100,7 +104,10 @@ class ModelTracker:
             logger.debug("frame %d: frame-to-model tracking not used: %s", frame.index, ref.reason)
             return None
         T_model = T_model_guess @ ref.T_a_b
-        self.volume.integrate(color, depth, T_model, intr)
+        self._unfused += 1
+        if not self.mature or self._unfused >= cfg.tracking.fuse_every:
+            self.volume.integrate(color, depth, T_model, intr)
+            self._unfused = 0
         return T_model
 
     def _view(self, frame: Frame) -> tuple[np.ndarray, np.ndarray, Intrinsics]:
