@@ -265,16 +265,17 @@ def _budget(
     It does not train when what is left of the budget cannot pay for ``train.min_steps`` steps of one timed step
     (the step not timed when nothing is left, its backward pass not when its forward pass alone is too long) and for
     the test-time pairs that adopting them needs: one gap's probes (``overlapping_gap``) and the held-back pairs
-    evaluated before and after (one such pair timed). Without the pairs' share, a budget that bought the steps alone
-    spent itself on the probes and the first evaluation and then stopped after a step (the kitchen: 4 s for nothing).
+    evaluated before and after (one such pair timed, its frames decoded as theirs are). Without the pairs' share, a
+    budget that bought the steps alone spent itself on the probes and the first evaluation and then stopped after a
+    step (the kitchen: 4-6 s for nothing).
     """
     tcfg = config.train
     start = time.perf_counter()
-    floor = frame_floor_seconds(sequence, config.fuse)
-    budget = tcfg.budget * len(sequence) * floor
-    min_steps = min(tcfg.min_steps, tcfg.steps)
-    # At the longest gap (fewest pairs where a short sequence leaves fewer starts than asked): a lower bound.
     n = len(sequence)
+    floor = frame_floor_seconds(sequence, config.fuse)
+    budget = tcfg.budget * n * floor
+    min_steps = min(tcfg.min_steps, tcfg.steps)
+    # Counted at the longest gap, which leaves a short sequence the fewest pairs.
     pairs = len(evaluation_pairs(n, tcfg.frame_gap, _GAP_PROBES)) + 2 * len(
         evaluation_pairs(n, tcfg.frame_gap, tcfg.val_pairs)
     )
@@ -284,11 +285,13 @@ def _budget(
 
     step_s = pair_s = math.inf
     if left() > 0:
-        pair = (0, min(tcfg.frame_gap, len(sequence) - 1))
+        pair = (0, min(tcfg.frame_gap, n - 1))
         step_s = seconds_per_step(model, inputs, pair, mcfg, tcfg, limit=left() / min_steps)
         if left() >= min_steps * step_s:
+            # Frames the step did not decode: the probes and held-back pairs decode theirs too.
+            far = (max(0, n - 1 - pair[1]), n - 1)
             t0 = time.perf_counter()
-            evaluate_model(model, sequence, [pair], mcfg.seed, check, inputs)
+            evaluate_model(model, sequence, [far], mcfg.seed, check, inputs)
             pair_s = time.perf_counter() - t0
             if left() >= min_steps * step_s + pairs * pair_s:
                 return budget, ""
@@ -296,7 +299,7 @@ def _budget(
     if math.isfinite(pair_s):
         steps += f" and {pairs} test-time pairs of {pair_s:.2f} s to choose and judge them"
     return budget, (
-        f"not trained: its budget of {budget:.1f} s (train.budget {tcfg.budget} x {len(sequence)} frames x "
+        f"not trained: its budget of {budget:.1f} s (train.budget {tcfg.budget} x {n} frames x "
         f"{1000 * floor:.0f} ms to decode and fuse a frame) buys fewer than {steps}"
     )
 

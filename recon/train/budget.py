@@ -25,7 +25,7 @@ from recon.config import FuseConfig, ModelConfig, TrainConfig
 from recon.errors import InputError
 from recon.model import RegistrationModel
 from recon.model.losses import render_losses
-from recon.train.loop import ModelInputs
+from recon.train.loop import ModelInputs, augment
 from recon.tsdf import TsdfVolume
 from recon.types import Sequence
 
@@ -72,17 +72,24 @@ def seconds_per_step(
     tcfg: TrainConfig,
     limit: float = math.inf,
 ) -> float:
-    """Seconds of one training step (forward, losses, backward) on ``train.batch_size`` copies of ``pair`` of
-    sequence 0 of ``inputs``, timed on a copy of ``model`` (a training forward moves BatchNorm's statistics).
+    """Seconds of one training step as the training loop takes it: ``train.batch_size`` pairs of sequence 0 of
+    ``inputs`` (``pair`` and the pairs after it, each frame decoded here as the loop decodes the frames it draws),
+    augmented, forward, losses and backward, timed on a copy of ``model`` (a training forward moves BatchNorm's
+    statistics). Timed on one decoded pair copied, a step read half of the loop's (0.23 against 0.48 s a step on
+    the kitchen), and a budget that looked big enough stopped after a few steps.
 
-    Where the forward pass and the losses alone take longer than ``limit`` seconds, their time (less than the
-    step's) without the backward pass: a caller asking whether a step fits ``limit`` has its answer.
+    Where the step up to its losses alone takes longer than ``limit`` seconds, that time (less than the step's)
+    without the backward pass: a caller asking whether a step fits ``limit`` has its answer.
     """
     probe = copy.deepcopy(model).train()
-    batch = inputs.batch([(0, *pair)] * max(tcfg.batch_size, 1), torch.device("cpu"))
+    i, j = pair
+    last = len(inputs.sequences[0]) - 1
+    triples = [(0, min(i + k, last), min(j + k, last)) for k in range(max(tcfg.batch_size, 1))]
+    generator = torch.Generator().manual_seed(tcfg.seed)
     start = time.perf_counter()
-    result = probe(*batch, stage="train", generator=torch.Generator().manual_seed(tcfg.seed))
-    loss = render_losses(result, *batch, mcfg).total
+    batch, model_inputs = augment(inputs.batch(triples, torch.device("cpu")), tcfg, generator)
+    result = probe(*model_inputs, stage="train", generator=generator)
+    loss = render_losses(result, *batch, mcfg, tcfg.min_agreement).total
     if (forward := time.perf_counter() - start) > limit:
         return forward
     loss.backward()

@@ -40,13 +40,15 @@ def test_the_frame_floor_is_measured_on_the_sequence_and_grows_with_the_fused_vo
     assert 0 < coarse < fine
 
 
-def test_timing_a_step_leaves_the_weights_and_gradients_alone() -> None:
+def test_timing_a_step_decodes_a_batch_of_pairs_and_leaves_the_weights_and_gradients_alone() -> None:
     sequence = _room(n_frames=8)
     torch.manual_seed(0)
     model = RegistrationModel(SMALL)
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    seconds = seconds_per_step(model, ModelInputs([sequence], 48, 64), (0, 4), SMALL, TrainConfig(batch_size=2))
+    inputs = ModelInputs([sequence], 48, 64)
+    seconds = seconds_per_step(model, inputs, (0, 4), SMALL, TrainConfig(batch_size=2))
     assert seconds > 0
+    assert sorted(inputs.cache) == [(0, 0), (0, 1), (0, 4), (0, 5)]  # two pairs decoded, as the loop's batch of two
     assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
     assert all(p.grad is None for p in model.parameters())
 
