@@ -132,9 +132,8 @@ class TrainConfig:
     min_steps: int = 20
     """``recon run``: a budget that buys fewer steps than this (or than ``steps``) trains nothing."""
     adopt_min_gain: float = 0.02
-    """``recon run``: the adapted weights replace the starting ones only when they lower the mean test-time loss
-    of the sequence's held-back evaluation pairs (no ground truth) by at least this fraction and do not lower
-    the pairs' geometric check pass rate."""
+    """``recon run``: the adapted weights replace the starting ones only when they lower the mean test-time loss of the
+    sequence's held-back pairs (no ground truth) by this fraction or more and do not lower their check pass rate."""
     batch_size: int = 2
     """Pairs per step (the paper: 8, in ``configs/paper.yaml``)."""
     lr: float = 1e-4
@@ -334,9 +333,8 @@ class RefineConfig:
     depth_max: float = 3.0
     """Depth beyond this many metres is ignored by the refinement (structured-light depth error grows as its square)."""
     depth_keep: float = 0.5
-    """Where less than this fraction of a frame's valid depth lies within ``depth_max``, the pair's limit rises to
-    this quantile of the frame's depth (0: never), at most to ``depth_max_far``. Frame-to-model tracking keeps
-    ``depth_max``."""
+    """Where less than this fraction of a frame's valid depth lies within ``depth_max``, the pair's limit rises to this
+    quantile of the frame's depth (0: never), at most to ``depth_max_far``; model tracking keeps ``depth_max``."""
     depth_max_far: float = 4.0
     """The farthest the odometry's depth limit rises to (``depth_keep``), metres."""
     depth_outlier: float = 0.07
@@ -377,16 +375,14 @@ class TrackingConfig:
     method: RefineStage = "point-to-plane"
     """The refinement stages (as ``refine.method``) against the model's ray cast (too blurred for ``hybrid``)."""
     depth_outlier: float = 0.02
-    """``refine.depth_outlier`` against the model (the Huber threshold is half of it): a TSDF's silhouettes bulge
-    into the band behind objects."""
+    """``refine.depth_outlier`` against the model (Huber at half of it): a TSDF's silhouettes bulge behind objects."""
     min_frames: int = 10
     """A model of fewer frames tracks and grows, but its poses are not used yet."""
     every: int = 1
     """Track and fuse every ``every``-th frame between keyframes (and every keyframe); the others are interpolated."""
     fuse_every: int = 2
-    """Once the model is mature (``min_frames``), every ``fuse_every``-th tracked frame is fused into it (1: every
-    one). At 30 fps consecutive frames add little the model lacks, and fusing is a third of a tracked frame's time:
-    the kitchen's register stage 60-65 -> 52-53 s, ATE 2.73-2.77 against 2.77-2.84 cm."""
+    """A mature model (``min_frames``) fuses every ``fuse_every``-th tracked frame (1: all): at 30 fps the next frame
+    adds little it lacks, and fusing is a third of a tracked frame's time (``pipelines/reconstruct/README.md``)."""
     width: int = 160
     """The tracking's image width (the model's ray cast, the odometry, the model's integration)."""
     iterations: list[int] = field(default_factory=lambda: [10, 10, 10, 15])
