@@ -26,7 +26,7 @@ import recon
 from recon.config import InputConfig, ModelConfig
 from recon.errors import ReconError
 from recon.io.formats.atomic import atomic_write_text
-from recon.model.precision import cpu_summary, precision_report
+from recon.model.precision import cpu_info, cpu_summary, precision_report
 from recon.pairwise import make_method
 from recon.pairwise.evaluation import PairsEvaluation, evaluate_pairs, format_summary_table
 from recon.stages.prepare import apply_color_registration
@@ -82,10 +82,11 @@ HARD_ROWS: list[Row] = [
     LEARNED_ROWS[0],
     LEARNED_ROWS[1],
     ("learned (shipped): no roll search", "learned", {"roll_search_test": []}),
+    *([("learned (shipped): float32", "learned", {"precision": "float32"})] if cpu_info().native_bf16 else []),
 ]
 """``--hard``: every registry method, the shipped and the untrained network (by default with the roll search where a
-pose's confidence is below ``model.roll_search_below``), and the shipped one without the search (``--checkpoint``: one
-row more)."""
+pose's confidence is below ``model.roll_search_below``), the shipped one without the search, and on a CPU with native
+bf16 (where the defaults compute in bfloat16) the shipped one in float32 (``--checkpoint``: one row more)."""
 
 SUBSETS = (5, 10, 20, 50, 100, 200)
 """Paper Table 3: the number of random correspondence subsets at inference (80 correspondences each)."""
