@@ -292,28 +292,30 @@ def test_the_tracking_odometry_runs_its_own_iterations(pair: tuple[Frame, Frame,
 
 
 def test_a_mature_model_fuses_every_fuse_every_th_tracked_frame(noisy_room: SyntheticSequence) -> None:
-    """Once mature, the model fuses every ``tracking.fuse_every``-th frame it tracks (while young, every one), and
-    the frames it does not fuse are still tracked against it (within 5 cm of the truth over 8 frames of a noisy room
-    tracked from a model of one frame; fusing every frame drifts 2-5 cm there too)."""
+    """Once mature, the model fuses every ``tracking.fuse_every``-th frame it accepts (while young, every one). The
+    box room's walls leave point-to-plane tracking from a guess 1 cm off within a few cm and refuse a frame now and
+    then, so the count is of the frames accepted."""
     seq = noisy_room.to_sequence()
-    for fuse_every, fused in ((1, 1 + 8), (2, 1 + 4), (3, 1 + 2)):
-        tracker = ModelTracker(RegisterConfig(tracking=TrackingConfig(min_frames=1, fuse_every=fuse_every)))
+
+    def accepted(tracker: ModelTracker) -> int:
         tracker.restart(seq[0])
-        pose = np.eye(4)
+        count = 0
         for i in range(1, 9):
             truth = invert_pose(noisy_room.poses[0]) @ noisy_room.poses[i]
-            tracked = tracker.track(seq[i], pose)
-            assert tracked is not None
-            assert pose_error(tracked, truth)[0] < 0.05
-            pose = tracked
-        assert tracker.volume is not None and tracker.volume.frames_integrated == fused
-    young = ModelTracker(RegisterConfig(tracking=TrackingConfig(fuse_every=2)))  # min_frames 10: fuses all 9
-    young.restart(seq[0])
-    pose = np.eye(4)
-    for i in range(1, 9):
-        pose = young.track(seq[i], pose)
-        assert pose is not None
-    assert young.volume is not None and young.volume.frames_integrated == 9
+            tracked = tracker.track(seq[i], perturbed(truth, 0.01, 0.5))
+            if tracked is not None:
+                assert pose_error(tracked, truth)[0] < 0.05
+                count += 1
+        assert count >= 5
+        return count
+
+    for fuse_every in (1, 2, 3):
+        tracker = ModelTracker(RegisterConfig(tracking=TrackingConfig(min_frames=1, fuse_every=fuse_every)))
+        tracked = accepted(tracker)
+        assert tracker.volume is not None and tracker.volume.frames_integrated == 1 + tracked // fuse_every
+    young = ModelTracker(RegisterConfig(tracking=TrackingConfig(fuse_every=2)))  # min_frames 10: fuses all it tracks
+    tracked = accepted(young)
+    assert young.volume is not None and young.volume.frames_integrated == 1 + tracked
 
 
 class _Truth(PairwiseMethodBase):

@@ -70,16 +70,16 @@ def test_a_budget_too_small_for_any_step_is_not_spent_on_timing_one(tmp_path: Pa
 
 def test_a_budget_that_buys_the_steps_but_not_the_pairs_judging_them_trains_nothing(tmp_path: Path) -> None:
     """Adopting trained weights needs the gap probes and the held-back pairs evaluated before and after; a budget
-    of a few seconds buys a step but not 2 x 40 such pairs, so nothing is trained (it used to train a step and then
+    of a few seconds buys a step but not 2 x 80 such pairs, so nothing is trained (it used to train a step and then
     stop, every second of it lost)."""
-    sequence = _room(n_frames=42)
+    sequence = _room(n_frames=82)
     seconds = 3.0
     budget = seconds / (len(sequence) * frame_floor_seconds(sequence, Config().fuse))  # about 3 s
-    config = replace(Config(), train=TrainConfig(budget=budget, steps=1, min_steps=1, frame_gap=2, val_pairs=40))
+    config = replace(Config(), train=TrainConfig(budget=budget, steps=1, min_steps=1, frame_gap=2, val_pairs=80))
     start = time.perf_counter()
     result = adapt_model(sequence, config, tmp_path / "run", None)
     assert result.steps == 0 and not result.adopted
-    assert re.search(r"fewer than 1 steps of \d+\.\d+ s or more and 86 test-time pairs of", result.reason), (
+    assert re.search(r"fewer than 1 steps of \d+\.\d+ s or more and 166 test-time pairs of", result.reason), (
         result.reason
     )
     assert time.perf_counter() - start < seconds + 2.0
