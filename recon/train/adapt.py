@@ -276,7 +276,7 @@ def _budget(
     budget = tcfg.budget * n * floor
     min_steps = min(tcfg.min_steps, tcfg.steps)
     # Counted at the longest gap, which leaves a short sequence the fewest pairs.
-    pairs = len(evaluation_pairs(n, tcfg.frame_gap, _GAP_PROBES)) + 2 * len(
+    test_pairs = len(evaluation_pairs(n, tcfg.frame_gap, _GAP_PROBES)) + 2 * len(
         evaluation_pairs(n, tcfg.frame_gap, tcfg.val_pairs)
     )
 
@@ -293,11 +293,11 @@ def _budget(
             t0 = time.perf_counter()
             evaluate_model(model, sequence, [far], mcfg.seed, check, inputs)
             pair_s = time.perf_counter() - t0
-            if left() >= min_steps * step_s + pairs * pair_s:
+            if left() >= min_steps * step_s + test_pairs * pair_s:
                 return budget, ""
     steps = f"{min_steps} steps" + (f" of {step_s:.2f} s or more" if math.isfinite(step_s) else "")
     if math.isfinite(pair_s):
-        steps += f" and {pairs} test-time pairs of {pair_s:.2f} s to choose and judge them"
+        steps += f" and {test_pairs} test-time pairs of {pair_s:.2f} s to choose and judge them"
     return budget, (
         f"not trained: its budget of {budget:.1f} s (train.budget {tcfg.budget} x {n} frames x "
         f"{1000 * floor:.0f} ms to decode and fuse a frame) buys fewer than {steps}"
