@@ -101,7 +101,9 @@ def dask_client(scheduler: str | None, plan: ClusterPlan | None) -> Iterator[Any
             return
         assert plan is not None
         env = {var: str(plan.threads_per_worker) for var in THREAD_ENV_VARS}
-        pre_spawn = {"distributed.nanny.pre-spawn-environ": {"MALLOC_TRIM_THRESHOLD_": 65536, **env}}
+        # Replaces Dask's own pre-spawn environment, whose MALLOC_TRIM_THRESHOLD_ (65536) turns off glibc's adaptive
+        # mmap threshold: every temporary over 128 KiB then costs fresh pages, and a sequence took 1.7-1.9x as long.
+        pre_spawn = {"distributed.nanny.pre-spawn-environ": env}
         with _environ(env), dask.config.set(pre_spawn):  # OMP & co. must be set before a worker imports numpy
             cluster = LocalCluster(
                 n_workers=plan.workers,
