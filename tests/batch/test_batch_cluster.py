@@ -1,4 +1,4 @@
-"""Sizing the local Dask cluster: workers x threads fill the usable cores, pinned when they fit."""
+"""The local Dask cluster: workers x threads fill the usable cores, pinned when they fit; the workers' environment."""
 
 from __future__ import annotations
 
