@@ -54,16 +54,24 @@ BASELINE_ROWS: list[Row] = [
     ("odometry-hybrid", "odometry-hybrid", {}),
 ]
 
+PAPER_SUBSETS: dict[str, Any] = {"estimator_test": "subsets"}
+"""The paper's test-time pose search (its randomized subsets) in place of the default RANSAC."""
+
 # The learned rows: options of recon.pairwise.learned.make_learned (``checkpoint``, ``random_init``, and
 # the inference fields of recon.config.ModelConfig). A name it does not take is reported, never dropped.
 LEARNED_ROWS: list[Row] = [
     ("learned (shipped)", "learned", {}),
     ("learned (untrained)", "learned", {"random_init": True}),
-    # The paper's inference as written: the best subset's fit, no inlier refit (our default refits).
-    ("learned (shipped): no inlier refit", "learned", {"refit_threshold_test": 0.0}),
-    ("learned (untrained): no inlier refit", "learned", {"random_init": True, "refit_threshold_test": 0.0}),
+    # The paper's inference as written: the best random subset's fit (our default: RANSAC), no inlier refit.
+    ("learned (shipped): paper's subsets", "learned", PAPER_SUBSETS),
+    ("learned (shipped): paper's subsets, no inlier refit", "learned", {**PAPER_SUBSETS, "refit_threshold_test": 0.0}),
+    (
+        "learned (untrained): paper's subsets, no inlier refit",
+        "learned",
+        {"random_init": True, **PAPER_SUBSETS, "refit_threshold_test": 0.0},
+    ),
     ("learned: no ratio test (inference)", "learned", {"ratio_test_test": False}),
-    ("learned: no randomized optimisation (inference)", "learned", {"randomized_test": False}),
+    ("learned: no randomized optimisation (inference)", "learned", {**PAPER_SUBSETS, "randomized_test": False}),
     # The accuracy cost of the coarse-to-fine speed-up: the same weights with exact dense matching.
     ("learned: exact matching (inference)", "learned", {"matching_test": "full"}),
 ]
@@ -82,6 +90,8 @@ HARD_ROWS: list[Row] = [
     LEARNED_ROWS[0],
     LEARNED_ROWS[1],
     ("learned (shipped): no roll search", "learned", {"roll_search_test": []}),
+    LEARNED_ROWS[2],
+    ("learned (untrained): paper's subsets", "learned", {"random_init": True, **PAPER_SUBSETS}),
     *([("learned (shipped): float32", "learned", {"precision": "float32"})] if cpu_info().native_bf16 else []),
 ]
 """``--hard``: every registry method, the shipped and the untrained network (by default with the roll search where a
@@ -93,7 +103,7 @@ SUBSETS = (5, 10, 20, 50, 100, 200)
 
 
 def subset_rows(subsets: tuple[int, ...] = SUBSETS) -> list[Row]:
-    return [(f"learned: {n} subsets", "learned", {"subsets_test": n}) for n in subsets]
+    return [(f"learned: {n} subsets", "learned", {**PAPER_SUBSETS, "subsets_test": n}) for n in subsets]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -70,8 +70,8 @@ class ModelConfig:
     encoder_shared_blocks: bool = True
     """Reuse the first residual stage as the second (the original code's ``layer2 = resnet.layer1``)."""
     precision: Precision = "auto"
-    """The encoder's and the matching shortlist's precision: ``auto`` (bfloat16 where the CPU computes it natively,
-    float32 elsewhere, where emulated bf16 is far slower), ``float32`` or ``bfloat16`` (``recon.model.precision``)."""
+    """The encoder's and matching shortlist's precision: ``auto`` (bfloat16 where the CPU has it natively, else float32:
+    emulated bf16 is far slower), ``float32`` or ``bfloat16`` (``recon.model.precision``)."""
     num_correspondences: int = 400
     """k, correspondences kept, half from each direction."""
     ratio_test_train: bool = True
@@ -97,8 +97,12 @@ class ModelConfig:
     """After the randomized optimisation, refit on the correspondences within this many metres of the chosen
     pose, then within half and a quarter of it; 0 = off, the paper (``recon.model.procrustes.refit_inliers``)."""
     subset_selection: Literal["squared", "distance"] = "distance"
-    """How the best subset fit is chosen: ``squared`` (the paper's Eq. 4: weighted squared residual over
-    all k) or ``distance`` (weighted mean distance; robust to gross outliers, see procrustes.py)."""
+    """The best subset fit by ``squared`` (the paper's Eq. 4: weighted squared residual over all k) or ``distance``
+    (weighted mean distance; robust to gross outliers, see procrustes.py)."""
+    estimator_test: Literal["subsets", "ransac"] = "ransac"
+    ransac_hypotheses: int = 500
+    """Inference: the pose before the refit by RANSAC (this many samples of 3 correspondences drawn by weight, support
+    within ``inlier_threshold``; ``procrustes.ransac_procrustes``) or the paper's ``subsets``; training: subsets."""
     render_mode: Literal["other", "joint"] = "other"
     """``other``: render each view from the other view's cloud (the paper); ``joint``: both clouds (ablation)."""
     render_radius: float = 2.0  # splat radius, pixels
@@ -244,23 +248,19 @@ class LoopConfig:
     min_keyframe_gap: int = 6
     """Candidates join keyframes at least this many keyframes apart (not frames: a keyframe-only recording gets loops
     over as many edges as 30 fps video, 30 frames there), beyond the neighbours odometry and skip edges link."""
-    appearance_top_k: int = 3
-    """Appearance candidates per keyframe: its k most similar keyframes beyond the gap (0 = off)."""
+    appearance_top_k: int = 3  # appearance candidates per keyframe: its k most similar beyond the gap (0 = off)
     appearance_min_similarity: float = 0.85
     """Cosine similarity of the global descriptors below which no appearance candidate is made (calibrated for
     ``recon.stages.loops.descriptors.appearance_descriptor``)."""
     proximity_radius: float = 0.5
     """Proximity candidates: camera centres within this many metres in the current estimate (0 = off)."""
-    proximity_max_angle_deg: float = 30.0
-    """... and optical axes within this many degrees of each other."""
+    proximity_max_angle_deg: float = 30.0  # ... and optical axes within this many degrees of each other
     proximity_rank: Literal["distance", "drift"] = "drift"
     """Proximity candidates' order: ``distance`` or ``drift`` (distance / sqrt(frames between): long excursions)."""
     max_candidates: int = 200
     """At most this many candidates in all, taken alternately from the best appearance and proximity ones."""
-    candidates_per_keyframe: float = 0.5
-    """... and at most this many per keyframe (0 = off): the budget follows the trajectory's length."""
-    min_confidence: float = 0.3
-    """A loop's registration confidence (inlier ratio) must reach this."""
+    candidates_per_keyframe: float = 0.5  # ... and at most this many per keyframe (0 = off): follows the length
+    min_confidence: float = 0.3  # a loop's registration confidence (inlier ratio) must reach this
     max_estimate_translation: float = 0.0
     """Reject a loop whose pose differs from the estimate's by more than this, metres (0 = off: loops fix drift)."""
     max_estimate_rotation_deg: float = 0.0  # the same for rotation, degrees (0 = off)

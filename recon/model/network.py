@@ -18,7 +18,7 @@ from recon.errors import CheckpointError
 from recon.model.correspondence import Correspondences, find_correspondences
 from recon.model.encoder import Encoder
 from recon.model.precision import compute_dtype
-from recon.model.procrustes import randomized_procrustes, refit_inliers, weighted_residual
+from recon.model.procrustes import randomized_procrustes, ransac_procrustes, refit_inliers, weighted_residual
 
 logger = logging.getLogger(__name__)
 
@@ -135,16 +135,19 @@ class RegistrationModel(nn.Module):
         )
         pa = torch.gather(xyz_a, 1, corr.idx_a.unsqueeze(-1).expand(-1, -1, 3))
         pb = torch.gather(xyz_b, 1, corr.idx_b.unsqueeze(-1).expand(-1, -1, 3))
-        T_a_b = randomized_procrustes(
-            pa,
-            pb,
-            corr.weight,
-            subsets=c.subsets_test if test else c.subsets_train,
-            subset_size=c.subset_size_test if test else c.subset_size_train,
-            randomized=c.randomized_test if test else c.randomized_train,
-            generator=generator,
-            selection=c.subset_selection,
-        )
+        if test and c.estimator_test == "ransac":
+            T_a_b = ransac_procrustes(pa, pb, corr.weight, c.ransac_hypotheses, c.inlier_threshold, generator)
+        else:
+            T_a_b = randomized_procrustes(
+                pa,
+                pb,
+                corr.weight,
+                subsets=c.subsets_test if test else c.subsets_train,
+                subset_size=c.subset_size_test if test else c.subset_size_train,
+                randomized=c.randomized_test if test else c.randomized_train,
+                generator=generator,
+                selection=c.subset_selection,
+            )
         refit_threshold = c.refit_threshold_test if test else c.refit_threshold_train
         if refit_threshold > 0:
             T_a_b = refit_inliers(T_a_b, pa, pb, corr.weight, refit_threshold)

@@ -103,6 +103,69 @@ def randomized_procrustes(
     return candidates[torch.arange(B, device=x_a.device), best]
 
 
+def ransac_procrustes(
+    x_a: torch.Tensor,
+    x_b: torch.Tensor,
+    w: torch.Tensor,
+    hypotheses: int = 500,
+    threshold: float = 0.05,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """``T_a_b`` (B, 4, 4) float64 by RANSAC over the weighted correspondences.
+
+    x_a, x_b: (B, K, 3) metres; w: (B, K) >= 0. Fits ``hypotheses`` minimal samples of 3 correspondences each,
+    drawn in proportion to their weights (in parallel), and keeps, per batch element, the fit whose correspondences
+    within ``threshold`` metres weigh most: the pose's confidence (``recon.pairwise.learned``) is that same weight
+    share. Not differentiable in its choice; inference only.
+
+    Deviation from the paper, whose test-time pose is the best of t random subsets of 80 (``randomized_procrustes``):
+    with an inlier share p a subset of 80 is clean with probability p^80, so where many correspondences are wrong (wide
+    baselines) every subset's fit is pulled off and the threshold-free subset score cannot tell them apart; a minimal
+    sample is clean with p^3 (500 samples hold one with 99% probability down to p = 0.21). Measured in
+    pipelines/pairwise/README.md ("RANSAC at inference").
+    """
+    B, K, _ = x_a.shape
+    with torch.no_grad():
+        # Indices by inverting the weights' CDF (with replacement: a repeated index makes a degenerate fit that finds
+        # little support; 50x faster than ``multinomial`` without replacement); the floor keeps zero weights drawable.
+        cdf = torch.cumsum(w.detach().float().clamp_min(0).cpu() + 1e-12, -1)
+        u = torch.rand(B, hypotheses * 3, generator=generator) * cdf[:, -1:]
+        idx = torch.searchsorted(cdf, u).clamp_max(K - 1).view(B, hypotheses, 3).to(x_a.device)
+        sa = torch.gather(x_a.unsqueeze(1).expand(-1, hypotheses, -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
+        sb = torch.gather(x_b.unsqueeze(1).expand(-1, hypotheses, -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
+        candidates = weighted_procrustes(sa, sb, torch.ones(sa.shape[:-1], dtype=torch.float64, device=x_a.device))
+        support = _support(candidates, x_a, x_b, w, threshold)
+    return candidates[torch.arange(B, device=x_a.device), support.argmax(1)]
+
+
+def _support(
+    candidates: torch.Tensor, x_a: torch.Tensor, x_b: torch.Tensor, w: torch.Tensor, threshold: float
+) -> torch.Tensor:
+    """(B, H) weight of the correspondences each of the candidates (B, H, 4, 4) puts within ``threshold`` metres.
+
+    |x_a - R x_b - t|^2 = |x_a|^2 + |x_b|^2 + |t|^2 + 2 (R^T t).x_b - 2 x_a.t - 2 vec(x_a x_b^T).vec(R) is linear in
+    17 numbers per correspondence and per candidate: one (K, 17) x (17, H) matmul, not H moved copies of the points.
+    """
+    a, b = x_a.double(), x_b.double()
+    R, t = candidates[..., :3, :3], candidates[..., :3, 3]
+    per_point = torch.cat(
+        [
+            (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2),
+            b,
+            a,
+            torch.ones_like(a[..., :1]),
+            (a * a + b * b).sum(-1, True),
+        ],
+        -1,
+    )  # (B, K, 17)
+    Rt_t = (R.transpose(-1, -2) @ t.unsqueeze(-1)).squeeze(-1)
+    per_candidate = torch.cat(
+        [-2 * R.flatten(-2), 2 * Rt_t, -2 * t, (t * t).sum(-1, True), torch.ones_like(t[..., :1])], -1
+    )  # (B, H, 17)
+    near = per_point @ per_candidate.transpose(-1, -2) < threshold**2  # (B, K, H)
+    return (w.double().unsqueeze(1) @ near.double()).squeeze(1)
+
+
 def refit_inliers(
     T_a_b: torch.Tensor,
     x_a: torch.Tensor,

@@ -67,6 +67,18 @@ def test_inference_refits_the_chosen_pose_on_its_inliers(frames: list[Frame]) ->
     assert np.allclose(refit.T_a_b, expected, atol=1e-5)
 
 
+def test_inference_takes_the_ransac_pose_unless_the_papers_subsets_are_asked_for(frames: list[Frame]) -> None:
+    # Without the refit the pose is the estimator's own: RANSAC maximises the very weight share the confidence reports.
+    ransac, subsets = (
+        LearnedRegistration.from_random_init(0, SMALL, refit_threshold_test=0.0, estimator_test=e).register(*frames)
+        for e in ("ransac", "subsets")
+    )
+    assert ransac.success and subsets.success
+    assert np.allclose(ransac.weights, subsets.weights)  # the same correspondences
+    assert not np.allclose(ransac.T_a_b, subsets.T_a_b, atol=1e-6)
+    assert ransac.confidence >= subsets.confidence
+
+
 def test_too_few_valid_points_fails_cleanly(frames: list[Frame]) -> None:
     method = LearnedRegistration.from_random_init(0, SMALL)
     empty = Frame(1, 0.0, frames[1].color, np.zeros_like(frames[1].depth), frames[1].intrinsics)

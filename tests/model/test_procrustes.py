@@ -1,4 +1,4 @@
-"""Weighted Procrustes: exact recovery, reflections, robustness of the randomized variant."""
+"""Weighted Procrustes: exact recovery, reflections, robustness of the randomized and RANSAC variants."""
 
 from __future__ import annotations
 
@@ -6,7 +6,13 @@ import numpy as np
 import torch
 
 from recon.geometry import make_pose, so3_exp
-from recon.model.procrustes import randomized_procrustes, refit_inliers, transform, weighted_procrustes
+from recon.model.procrustes import (
+    randomized_procrustes,
+    ransac_procrustes,
+    refit_inliers,
+    transform,
+    weighted_procrustes,
+)
 
 
 def _pose(seed: int) -> torch.Tensor:
@@ -89,3 +95,36 @@ def test_inlier_refit_keeps_the_pose_without_enough_inliers() -> None:
     far[0, :3, 3] += 5.0  # no correspondence within the threshold of this pose
     w = torch.ones(1, x_a.shape[1], dtype=torch.float64)
     assert torch.equal(refit_inliers(far, x_a, x_b, w, threshold=0.1), far)
+
+
+def _translation_error(T_est: torch.Tensor, T: torch.Tensor) -> float:
+    return float(torch.linalg.norm(T_est[0, :3, 3] - T[:3, 3]))
+
+
+def test_ransac_finds_the_pose_where_every_random_subset_holds_outliers() -> None:
+    # 80% wrong correspondences (a wide baseline's share): every subset of 80 is mostly outliers, a sample of 3
+    # is clean one time in 125, so 500 samples find the pose.
+    T, x_a, x_b, gen = _noisy_with_outliers(6, outliers=0.8)
+    w = torch.ones(1, x_a.shape[1], dtype=torch.float64)
+    subsets = randomized_procrustes(x_a, x_b, w, subsets=100, subset_size=80, generator=gen)
+    ransac = ransac_procrustes(x_a, x_b, w, hypotheses=500, threshold=0.05, generator=gen)
+    assert _translation_error(subsets, T) > 0.2
+    assert _translation_error(refit_inliers(ransac, x_a, x_b, w, threshold=0.1), T) < 0.01
+
+
+def test_ransac_draws_by_weight_and_counts_weighted_support() -> None:
+    # Most correspondences agree on another pose but weigh nothing: counted unweighted, the decoy would win.
+    T, x_a, x_b, gen = _noisy_with_outliers(7, outliers=0.0)
+    x_a[0, 150:] = transform(_pose(8), x_b[0, 150:])
+    w = torch.cat([torch.full((150,), 0.2), torch.zeros(250)]).double()[None]
+    est = ransac_procrustes(x_a, x_b, w, hypotheses=50, threshold=0.05, generator=gen)
+    assert _translation_error(est, T) < 0.05
+
+
+def test_ransac_keeps_a_finite_pose_with_fewer_than_three_weights() -> None:
+    _, x_a, x_b, gen = _noisy_with_outliers(9)
+    w = torch.zeros(2, x_a.shape[1], dtype=torch.float64)
+    w[0, :2] = 1.0
+    est = ransac_procrustes(x_a.expand(2, -1, -1), x_b.expand(2, -1, -1), w, hypotheses=20, generator=gen)
+    assert est.shape == (2, 4, 4)
+    assert torch.isfinite(est).all()
