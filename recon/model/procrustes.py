@@ -116,7 +116,7 @@ def ransac_procrustes(
     x_a, x_b: (B, K, 3) metres; w: (B, K) >= 0. Fits ``hypotheses`` minimal samples of 3 correspondences each,
     drawn in proportion to their weights (in parallel), and keeps, per batch element, the fit whose correspondences
     within ``threshold`` metres weigh most: the pose's confidence (``recon.pairwise.learned``) is that same weight
-    share. Not differentiable in its choice; inference only.
+    share. Not differentiable (inference only).
 
     Deviation from the paper, whose test-time pose is the best of t random subsets of 80 (``randomized_procrustes``):
     with an inlier share p a subset of 80 is clean with probability p^80, so where many correspondences are wrong (wide
