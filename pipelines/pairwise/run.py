@@ -95,8 +95,9 @@ HARD_ROWS: list[Row] = [
     *([("learned (shipped): float32", "learned", {"precision": "float32"})] if cpu_info().native_bf16 else []),
 ]
 """``--hard``: every registry method, the shipped and the untrained network (by default with the roll search where a
-pose's confidence is below ``model.roll_search_below``), the shipped one without the search, and on a CPU with native
-bf16 (where the defaults compute in bfloat16) the shipped one in float32 (``--checkpoint``: one row more)."""
+pose's confidence is below ``model.roll_search_below``), the shipped one without the search, both with the paper's
+subsets in place of RANSAC, and on a CPU with native bf16 (where the defaults compute in bfloat16) the shipped one in
+float32 (``--checkpoint``: one row more)."""
 
 SUBSETS = (5, 10, 20, 50, 100, 200)
 """Paper Table 3: the number of random correspondence subsets at inference (80 correspondences each)."""

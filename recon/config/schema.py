@@ -57,8 +57,7 @@ class ModelConfig:
     """The paper's registration model: architecture, matching, alignment, rendering and loss weights.
 
     Options ending in ``_train`` / ``_test`` apply during training / inference separately, as the paper ablates them
-    (Sec. 5.3). Architecture fields are stored in every checkpoint, which only loads into the same architecture.
-    """
+    (Sec. 5.3). Architecture fields are stored in every checkpoint, which only loads into the same architecture."""
 
     image_height: int = 96
     image_width: int = 128
@@ -113,8 +112,9 @@ class ModelConfig:
     loss_corr: float = 0.1
     roll_search_test: list[float] = field(default_factory=lambda: [-45.0, -20.0, 20.0, 45.0])
     roll_search_below: float = 0.2
-    """Inference: where a pose's confidence is below ``roll_search_below``, view b is also registered rolled by each
-    of these angles (degrees); a rolled pose as sure replaces it if more confident ([] = off; ``recon.pairwise``)."""
+    roll_search_accept: float = 0.1
+    """Inference: below a confidence of ``roll_search_below`` view b is also registered rolled by each of these
+    angles (degrees); a rolled pose of ``roll_search_accept`` or more replaces it if more confident ([] = off)."""
     min_valid_points: int = 400  # inference: fewer valid-depth pixels at the model's size fail the pair
     min_correspondences: int = 20  # inference: fewer correspondences with a positive weight fail the pair
     inlier_threshold: float = 0.05

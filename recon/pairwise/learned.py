@@ -183,10 +183,11 @@ class LearnedRegistration(PairwiseMethodBase):
     def _unsure(self, result: PairResult) -> bool:
         """Whether the roll search should try: it is on (``roll_search``, ``model.roll_search_test``) and ``result``
         failed or its confidence is below ``model.roll_search_below``. Chosen on the training frames (RedKitchen
-        0-799, SUN3D fragment 1, pairs 20-60 apart, upright and rolled by up to 60 degrees): below 0.1-0.3 the
-        search finds every rolled pair it finds at all, and it then runs on 1.5% of the upright held-out pairs (a
-        third of the training frames' wide ones, most of them wrong at any roll). On the same frames the angles
-        -45, -20, 20, 45 found more rolled pairs than -40, 40 or -60, -30, 30, 60 (``pipelines/pairwise``)."""
+        0-799, SUN3D fragment 1, pairs 20-60 apart, upright and rolled by up to 60 degrees): searching below 0.2 and
+        taking a rolled pose from 0.1 (``model.roll_search_accept``) found more rolled pairs than one threshold of
+        0.05-0.4 for both (RANSAC's poses, whose confidences read higher than the paper's subsets', with which 0.2
+        was chosen for both). On the same frames the angles -45, -20, 20, 45 found more rolled pairs than -40, 40 or
+        -60, -30, 30, 60 (``pipelines/pairwise``)."""
         return (
             self.roll_search
             and bool(self.config.roll_search_test)
@@ -198,7 +199,7 @@ class LearnedRegistration(PairwiseMethodBase):
     ) -> PairResult:
         """The best of ``first`` and the poses found with view b rolled by each of ``model.roll_search_test``
         degrees (``recon.model.augment.roll_views``; the roll composed back out of the pose), by confidence; a rolled
-        pose must itself reach ``model.roll_search_below`` (without that, 3 of 980 upright RedKitchen pairs took a
+        pose must itself reach ``model.roll_search_accept`` (without a floor, 3 of 980 upright RedKitchen pairs took a
         wrong rolled pose, more confident than their right but unsure first one).
 
         A camera roll of 60 degrees defeats an encoder trained on upright video; rolled by the opposite of a
@@ -213,7 +214,7 @@ class LearnedRegistration(PairwiseMethodBase):
                 feat_a[None], depth_a[None], K_a[None], feat, depth, K_b, stage="test", generator=generator
             )
             rolled = self._result(out, 0, roll_pose(angle))
-            sure = rolled.success and rolled.confidence >= self.config.roll_search_below
+            sure = rolled.success and rolled.confidence >= self.config.roll_search_accept
             if sure and (not best.success or rolled.confidence > best.confidence):
                 best = rolled
         return best

@@ -189,9 +189,9 @@ def test_the_roll_search_recovers_a_pair_rolled_by_sixty_degrees_and_runs_only_w
 
 
 def test_an_unsure_rolled_pose_never_replaces_the_first(frames: list[Frame]) -> None:
-    """Below a threshold no pose can reach, the pair is searched and none of its rolled poses is taken, not even the
-    right one of a pair rolled by 60 degrees (more confident than its first)."""
+    """With a floor no pose can reach, the pair is searched and none of its rolled poses is taken, not even the right
+    one of a pair rolled by 60 degrees (more confident than its first)."""
     a, b = frames[0], roll_frame(frames[1], 60.0)
     plain = LearnedRegistration(roll_search_test=[]).register(a, b)
-    searched = LearnedRegistration(roll_search_below=1.5).register(a, b)
+    searched = LearnedRegistration(roll_search_below=1.5, roll_search_accept=1.5).register(a, b)
     np.testing.assert_array_equal(searched.T_a_b, plain.T_a_b)
