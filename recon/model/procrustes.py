@@ -56,6 +56,11 @@ def weighted_residual(T_a_b: torch.Tensor, x_a: torch.Tensor, x_b: torch.Tensor,
     return (w.to(T_a_b.dtype) * r2).mean(-1)
 
 
+def _rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """(B, S, n, 3) points of x (B, K, 3) at idx (B, S, n): S samples of n correspondences each."""
+    return torch.gather(x.unsqueeze(1).expand(-1, idx.shape[1], -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
+
+
 def randomized_procrustes(
     x_a: torch.Tensor,
     x_b: torch.Tensor,
@@ -85,8 +90,7 @@ def randomized_procrustes(
     # The subset_size smallest of K random numbers: a random subset (``topk``, the first of an ``argsort``, 3x faster).
     keys = torch.rand(B, subsets, K, generator=generator, device="cpu")
     idx = keys.topk(subset_size, dim=-1, largest=False).indices.to(x_a.device)
-    sa = torch.gather(x_a.unsqueeze(1).expand(-1, subsets, -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
-    sb = torch.gather(x_b.unsqueeze(1).expand(-1, subsets, -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
+    sa, sb = _rows(x_a, idx), _rows(x_b, idx)
     sw = torch.gather(w.unsqueeze(1).expand(-1, subsets, -1), 2, idx)
     candidates = weighted_procrustes(sa, sb, sw)  # (B, t, 4, 4)
     with torch.no_grad():
@@ -131,8 +135,7 @@ def ransac_procrustes(
         cdf = torch.cumsum(w.detach().float().clamp_min(0).cpu() + 1e-12, -1)
         u = torch.rand(B, hypotheses * 3, generator=generator) * cdf[:, -1:]
         idx = torch.searchsorted(cdf, u).clamp_max(K - 1).view(B, hypotheses, 3).to(x_a.device)
-        sa = torch.gather(x_a.unsqueeze(1).expand(-1, hypotheses, -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
-        sb = torch.gather(x_b.unsqueeze(1).expand(-1, hypotheses, -1, -1), 2, idx.unsqueeze(-1).expand(-1, -1, -1, 3))
+        sa, sb = _rows(x_a, idx), _rows(x_b, idx)
         candidates = weighted_procrustes(sa, sb, torch.ones(sa.shape[:-1], dtype=torch.float64, device=x_a.device))
         support = _support(candidates, x_a, x_b, w, threshold)
     return candidates[torch.arange(B, device=x_a.device), support.argmax(1)]

@@ -20,6 +20,10 @@ def _pose(seed: int) -> torch.Tensor:
     return torch.from_numpy(make_pose(so3_exp(rng.normal(size=3) * 0.5), rng.normal(size=3)))
 
 
+def _translation_error(T_est: torch.Tensor, T: torch.Tensor) -> float:
+    return float(torch.linalg.norm(T_est[0, :3, 3] - T[:3, 3]))
+
+
 def test_recovers_known_transform_exactly() -> None:
     torch.manual_seed(0)
     T = _pose(1)
@@ -61,11 +65,10 @@ def test_randomized_subsets_survive_40_percent_outliers() -> None:
     bad = torch.randperm(k, generator=gen)[: int(0.4 * k)]
     x_a[0, bad] = torch.randn(len(bad), 3, generator=gen, dtype=torch.float64) * 2.0
     w = torch.ones(1, k, dtype=torch.float64)
-    plain = weighted_procrustes(x_a, x_b, w)[0]
-    robust = randomized_procrustes(x_a, x_b, w, subsets=100, subset_size=8, generator=gen)[0]
-    err = lambda E: float(torch.linalg.norm(E[:3, 3] - T[:3, 3]))  # noqa: E731
-    assert err(plain) > 0.1  # the plain fit is pulled off by the outliers
-    assert err(robust) < 0.05
+    plain = weighted_procrustes(x_a, x_b, w)
+    robust = randomized_procrustes(x_a, x_b, w, subsets=100, subset_size=8, generator=gen)
+    assert _translation_error(plain, T) > 0.1  # the plain fit is pulled off by the outliers
+    assert _translation_error(robust, T) < 0.05
 
 
 def _noisy_with_outliers(seed: int, k: int = 400, noise: float = 0.005, outliers: float = 0.4):
@@ -83,10 +86,9 @@ def test_inlier_refit_beats_the_best_subset_fit() -> None:
     w = torch.ones(1, x_a.shape[1], dtype=torch.float64)
     subset = randomized_procrustes(x_a, x_b, w, subsets=100, subset_size=8, generator=gen)
     refit = refit_inliers(subset, x_a, x_b, w, threshold=0.1)
-    err = lambda E: float(torch.linalg.norm(E[0, :3, 3] - T[:3, 3]))  # noqa: E731
     # 8 noisy points fix the pose to centimetres; all 240 inliers to millimetres.
-    assert err(refit) < 0.5 * err(subset)
-    assert err(refit) < 0.003
+    assert _translation_error(refit, T) < 0.5 * _translation_error(subset, T)
+    assert _translation_error(refit, T) < 0.003
 
 
 def test_inlier_refit_keeps_the_pose_without_enough_inliers() -> None:
@@ -95,10 +97,6 @@ def test_inlier_refit_keeps_the_pose_without_enough_inliers() -> None:
     far[0, :3, 3] += 5.0  # no correspondence within the threshold of this pose
     w = torch.ones(1, x_a.shape[1], dtype=torch.float64)
     assert torch.equal(refit_inliers(far, x_a, x_b, w, threshold=0.1), far)
-
-
-def _translation_error(T_est: torch.Tensor, T: torch.Tensor) -> float:
-    return float(torch.linalg.norm(T_est[0, :3, 3] - T[:3, 3]))
 
 
 def test_ransac_finds_the_pose_where_every_random_subset_holds_outliers() -> None:
