@@ -272,11 +272,14 @@ class _Run:
 
     def method(self) -> RefinedRegistration:
         """The base method with refinement and the geometric check, as the loops stage verifies candidates (with the
-        register stage's fallback method where ``loops.fallback`` asks for it)."""
+        register stage's fallback method where ``loops.fallback`` asks for it, and ``loops.min_confidence`` ranking
+        an unrefined pose under the fallback's where only that one reaches it)."""
         if self._method is None:
             wanted = loops_need_fallback(self.sequence.timestamps, self.config.loops.fallback)
             fallback = checkpoints.make_fallback_method(self.config) if wanted else None
-            self._method = RefinedRegistration(self.base_method(), self.config.register, fallback)
+            self._method = RefinedRegistration(
+                self.base_method(), self.config.register, fallback, self.config.loops.min_confidence
+            )
         return self._method
 
     def _compute_register(self) -> RegisterResult:

@@ -82,10 +82,19 @@ class RefinedRegistration(PairwiseMethodBase):
 
     name = "refined"
 
-    def __init__(self, base: PairwiseMethod, config: RegisterConfig, fallback: PairwiseMethod | None = None) -> None:
+    def __init__(
+        self,
+        base: PairwiseMethod,
+        config: RegisterConfig,
+        fallback: PairwiseMethod | None = None,
+        min_confidence: float = 0.0,
+    ) -> None:
         self.base = base
         self.fallback = fallback
         """Registers a pair whose base pose fails (before the caller's guess is tried); None: no fallback."""
+        self.min_confidence = min_confidence
+        """An unrefined pose whose method's confidence is below this ranks under one that reaches it (the loops
+        stage gives ``loops.min_confidence``, the gate its loops face after this)."""
         self.config = config
         self.check = GeometricCheck(config.check)
         self.clouds = CloudCache()
@@ -113,7 +122,8 @@ class RefinedRegistration(PairwiseMethodBase):
         A method's pose is refined within the tight ``refine.max_*`` bounds (it should already be close), or, with
         ``refine.wide``, by as much as the refinement goes when the pose after it passes the geometric check (else
         the unrefined pose is checked). Where the base pose is not both refined and passing, the fallback method's
-        pose (when there is one) is tried the same way and wins when it does better. Where that fails too and a guess
+        pose (when there is one) is tried the same way and wins when it ranks higher (``_Attempt.rank``: refined and
+        passing, then passing at ``min_confidence``, then passing). Where that fails too and a guess
         is given, the guess is refined within the looser ``refine.guess_max_*`` bounds (a motion guess can be several
         centimetres off) and, when accepted and it passes the check, used instead (``fallback``).
         """
@@ -126,7 +136,7 @@ class RefinedRegistration(PairwiseMethodBase):
             other = register_many(self.fallback, [(frame_a, frame_b)])[0]
             again = self._attempt(frame_a, frame_b, other.T_a_b if other.success else None, False)
             again.method, again.confidence = getattr(self.fallback, "name", "fallback"), float(other.confidence)
-            if again.passed and (again.refined or not first.passed):
+            if again.rank(self.min_confidence) > first.rank(self.min_confidence):
                 best = again
         if guess is not None and cfg.refine.enabled and not (best.passed and best.refined):
             second = self._attempt(frame_a, frame_b, guess, True)
@@ -242,3 +252,15 @@ class _Attempt:
     residual: float = float("nan")
     method: str = ""
     confidence: float = 0.0
+
+    def rank(self, min_confidence: float) -> int:
+        """How good a hypothesis is, method-independently where possible: 3 refined and passing the check, 2 passing
+        unrefined with the method's confidence at ``min_confidence``, 1 passing below it, 0 failing. Confidences of
+        two methods are not on one scale, so they decide only against the gate a caller applies next: a loop's
+        learned pose that passes the check at confidence 0.1 would be dropped there while a fallback's pose that
+        passes at 0.7 is kept."""
+        if not self.passed:
+            return 0
+        if self.refined:
+            return 3
+        return 2 if self.confidence >= min_confidence else 1

@@ -129,13 +129,13 @@ class _Fixed(PairwiseMethodBase):
 
     name = "fixed"
 
-    def __init__(self, T: np.ndarray, success: bool = True) -> None:
-        self.T, self.success = T, success
+    def __init__(self, T: np.ndarray, success: bool = True, confidence: float = 0.9) -> None:
+        self.T, self.success, self.confidence = T, success, confidence
 
     def _register(self, frame_a: Frame, frame_b: Frame) -> PairResult:
         if not self.success:
             return PairResult.failed("no correspondences")
-        return PairResult(self.T, True, confidence=0.9, information=np.eye(6))
+        return PairResult(self.T, True, confidence=self.confidence, information=np.eye(6))
 
 
 def test_a_wrong_base_pose_falls_back_to_refining_the_motion_guess(pair: tuple[Frame, Frame, np.ndarray]) -> None:
@@ -170,8 +170,8 @@ def test_a_wide_refinement_stands_on_the_check_after_it(pair: tuple[Frame, Frame
 
 
 class _Named(_Fixed):
-    def __init__(self, name: str, T: np.ndarray, success: bool = True) -> None:
-        super().__init__(T, success)
+    def __init__(self, name: str, T: np.ndarray, success: bool = True, confidence: float = 0.9) -> None:
+        super().__init__(T, success, confidence)
         self.name = name
 
 
@@ -193,6 +193,29 @@ def test_the_fallback_method_comes_before_the_guess_and_names_the_winner(
     # The fallback is not asked when the first method's pose is refined and passes.
     kept = RefinedRegistration(good, config, fallback=failing).estimate_many([(frame_a, frame_b)])[0]
     assert kept.method == "second"
+
+
+def test_an_unrefined_pose_under_the_callers_confidence_gives_way_to_a_fallback_pose_that_reaches_it(
+    pair: tuple[Frame, Frame, np.ndarray],
+) -> None:
+    """Both poses pass the check unrefined (refinement off): by default the base method's stays, as any passing
+    pose does; with the loops stage's ``min_confidence`` the fallback's wins where only it reaches the gate, so a
+    loop is not dropped for the base method's low confidence while a sure pose of the same pair was at hand."""
+    frame_a, frame_b, truth = pair
+    unrefined = RegisterConfig(refine=RefineConfig(enabled=False))
+    unsure = _Named("first", perturbed(truth, 0.01, 0.5), confidence=0.1)
+    sure = _Named("second", perturbed(truth, 0.015, 0.5), confidence=0.7)
+
+    def winner(fallback: _Named, min_confidence: float) -> tuple[str, float]:
+        method = RefinedRegistration(unsure, unrefined, fallback=fallback, min_confidence=min_confidence)
+        estimate = method.estimate_many([(frame_a, frame_b)])[0]
+        assert estimate.success and not estimate.refined, estimate.result.reason
+        return estimate.method, estimate.result.confidence
+
+    assert winner(sure, 0.0) == ("first", pytest.approx(0.1))
+    assert winner(sure, 0.3) == ("second", pytest.approx(0.7))
+    # Under the gate both: no rank between them, the base method's pose stays.
+    assert winner(_Named("third", perturbed(truth, 0.015, 0.5), confidence=0.2), 0.3)[0] == "first"
 
 
 def test_a_good_base_pose_is_kept_and_the_guess_not_used(pair: tuple[Frame, Frame, np.ndarray]) -> None:
