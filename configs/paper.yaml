@@ -8,7 +8,7 @@ model:
   num_correspondences: 400
   subsets_train: 10
   subset_size_train: 80
-  estimator_test: subsets   # the paper's test-time pose (recon's default too; ransac is the option)
+  estimator_test: subsets   # the paper's test-time pose (recon's default: ransac)
   subsets_test: 100
   subset_size_test: 80
   matching_train: full      # exact matching, as the paper (cheap on a GPU)

@@ -54,23 +54,27 @@ BASELINE_ROWS: list[Row] = [
     ("odometry-hybrid", "odometry-hybrid", {}),
 ]
 
+PAPER_SUBSETS: dict[str, Any] = {"estimator_test": "subsets"}
+"""The paper's test-time pose search (its randomized subsets) in place of the default RANSAC."""
+
 # The learned rows: options of recon.pairwise.learned.make_learned (``checkpoint``, ``random_init``, and
 # the inference fields of recon.config.ModelConfig). A name it does not take is reported, never dropped.
 LEARNED_ROWS: list[Row] = [
     ("learned (shipped)", "learned", {}),
     ("learned (untrained)", "learned", {"random_init": True}),
-    # The paper's inference as written: the best subset's fit, no inlier refit (our default refits).
-    ("learned (shipped): no inlier refit", "learned", {"refit_threshold_test": 0.0}),
-    ("learned (untrained): no inlier refit", "learned", {"random_init": True, "refit_threshold_test": 0.0}),
+    # The paper's inference as written: the best random subset's fit (our default: RANSAC), no inlier refit.
+    ("learned (shipped): paper's subsets", "learned", PAPER_SUBSETS),
+    ("learned (shipped): paper's subsets, no inlier refit", "learned", {**PAPER_SUBSETS, "refit_threshold_test": 0.0}),
+    (
+        "learned (untrained): paper's subsets, no inlier refit",
+        "learned",
+        {"random_init": True, **PAPER_SUBSETS, "refit_threshold_test": 0.0},
+    ),
     ("learned: no ratio test (inference)", "learned", {"ratio_test_test": False}),
-    ("learned: no randomized optimisation (inference)", "learned", {"randomized_test": False}),
+    ("learned: no randomized optimisation (inference)", "learned", {**PAPER_SUBSETS, "randomized_test": False}),
     # The accuracy cost of the coarse-to-fine speed-up: the same weights with exact dense matching.
     ("learned: exact matching (inference)", "learned", {"matching_test": "full"}),
 ]
-
-RANSAC: dict[str, Any] = {"estimator_test": "ransac", "roll_search_accept": 0.1}
-"""The learned pose by RANSAC over its correspondences, with the roll-search floor chosen for it (not the default:
-pipelines/pairwise/README.md, "RANSAC at inference")."""
 
 HARD_SETS: list[tuple[str, str, range | None, tuple[int, ...], int]] = [
     ("7-Scenes redkitchen 800-999", "7scenes-redkitchen", range(800, 1000), (20, 40, 60), 5),
@@ -86,21 +90,21 @@ HARD_ROWS: list[Row] = [
     LEARNED_ROWS[0],
     LEARNED_ROWS[1],
     ("learned (shipped): no roll search", "learned", {"roll_search_test": []}),
-    ("learned (shipped): RANSAC", "learned", RANSAC),
-    ("learned (untrained): RANSAC", "learned", {"random_init": True, **RANSAC}),
+    LEARNED_ROWS[2],
+    ("learned (untrained): paper's subsets", "learned", {"random_init": True, **PAPER_SUBSETS}),
     *([("learned (shipped): float32", "learned", {"precision": "float32"})] if cpu_info().native_bf16 else []),
 ]
 """``--hard``: every registry method, the shipped and the untrained network (by default with the roll search where a
-pose's confidence is below ``model.roll_search_below``), the shipped one without the search, both by RANSAC, and on a
-CPU with native bf16 (where the defaults compute in bfloat16) the shipped one in float32 (``--checkpoint``: one row
-more)."""
+pose's confidence is below ``model.roll_search_below``), the shipped one without the search, both with the paper's
+subsets in place of RANSAC, and on a CPU with native bf16 (where the defaults compute in bfloat16) the shipped one in
+float32 (``--checkpoint``: one row more)."""
 
 SUBSETS = (5, 10, 20, 50, 100, 200)
 """Paper Table 3: the number of random correspondence subsets at inference (80 correspondences each)."""
 
 
 def subset_rows(subsets: tuple[int, ...] = SUBSETS) -> list[Row]:
-    return [(f"learned: {n} subsets", "learned", {"subsets_test": n}) for n in subsets]
+    return [(f"learned: {n} subsets", "learned", {**PAPER_SUBSETS, "subsets_test": n}) for n in subsets]
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

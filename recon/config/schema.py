@@ -98,10 +98,10 @@ class ModelConfig:
     subset_selection: Literal["squared", "distance"] = "distance"
     """The best subset fit by ``squared`` (the paper's Eq. 4: weighted squared residual over all k) or ``distance``
     (weighted mean distance; robust to gross outliers, see procrustes.py)."""
-    estimator_test: Literal["subsets", "ransac"] = "subsets"
+    estimator_test: Literal["subsets", "ransac"] = "ransac"
     ransac_hypotheses: int = 500
-    """Inference: the pose before the refit by the paper's ``subsets`` or by RANSAC (this many samples of 3 drawn by
-    weight, support within ``inlier_threshold``; ``procrustes.ransac_procrustes``); training always by subsets."""
+    """Inference: the pose before the refit by RANSAC (this many samples of 3 correspondences drawn by weight, support
+    within ``inlier_threshold``; ``procrustes.ransac_procrustes``) or the paper's ``subsets``; training: subsets."""
     render_mode: Literal["other", "joint"] = "other"
     """``other``: render each view from the other view's cloud (the paper); ``joint``: both clouds (ablation)."""
     render_radius: float = 2.0  # splat radius, pixels
@@ -112,7 +112,7 @@ class ModelConfig:
     loss_corr: float = 0.1
     roll_search_test: list[float] = field(default_factory=lambda: [-45.0, -20.0, 20.0, 45.0])
     roll_search_below: float = 0.2
-    roll_search_accept: float = 0.2
+    roll_search_accept: float = 0.1
     """Inference: below a confidence of ``roll_search_below`` view b is also registered rolled by each of these
     angles (degrees); a rolled pose of ``roll_search_accept`` or more replaces it if more confident ([] = off)."""
     min_valid_points: int = 400  # inference: fewer valid-depth pixels at the model's size fail the pair

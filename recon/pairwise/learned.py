@@ -183,11 +183,11 @@ class LearnedRegistration(PairwiseMethodBase):
     def _unsure(self, result: PairResult) -> bool:
         """Whether the roll search should try: it is on (``roll_search``, ``model.roll_search_test``) and ``result``
         failed or its confidence is below ``model.roll_search_below``. Chosen on the training frames (RedKitchen
-        0-799, SUN3D fragment 1, pairs 20-60 apart, upright and rolled by up to 60 degrees): below 0.1-0.3 the search
-        finds every rolled pair it finds at all (with ``model.estimator_test=ransac``, whose confidences read higher,
-        searching below 0.2 and taking a rolled pose from 0.1, ``model.roll_search_accept``, found the most). On the
-        same frames the angles -45, -20, 20, 45 found more rolled pairs than -40, 40 or -60, -30, 30, 60
-        (``pipelines/pairwise``)."""
+        0-799, SUN3D fragment 1, pairs 20-60 apart, upright and rolled by up to 60 degrees): searching below 0.2 and
+        taking a rolled pose from 0.1 (``model.roll_search_accept``) found more rolled pairs than one threshold of
+        0.05-0.4 for both (RANSAC's poses, whose confidences read higher than the paper's subsets', with which 0.2
+        was chosen for both). On the same frames the angles -45, -20, 20, 45 found more rolled pairs than -40, 40 or
+        -60, -30, 30, 60 (``pipelines/pairwise``)."""
         return (
             self.roll_search
             and bool(self.config.roll_search_test)
