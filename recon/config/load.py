@@ -236,6 +236,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     yield "optimize.cauchy_scale", opt.cauchy_scale > 0, "> 0"
     yield "model.roll_search_below", c.model.roll_search_below >= 0, ">= 0 (a confidence; above 1: every pair)"
     yield "model.roll_search_accept", c.model.roll_search_accept >= 0, ">= 0 (a confidence)"
+    yield "model.second_motion_gain", 0 <= c.model.second_motion_gain <= 1, "in [0, 1] (a share of the view; 0 = off)"
     yield "train.budget", c.train.budget >= 0, ">= 0 (0 = no time limit)"
     yield "train.min_steps", c.train.min_steps >= 0, ">= 0"
     yield "train.roll_deg", 0 <= c.train.roll_deg <= 180, "in [0, 180] degrees"

@@ -62,12 +62,9 @@ class ModelConfig:
     image_height: int = 96
     image_width: int = 128
     """Input size the frames are resized to (the paper: 128 x 128). Must be divisible by ``coarse_factor``."""
-    feature_dim: int = 32
-    """F, features per pixel (the paper: 32)."""
-    encoder_width: int = 32
-    """Channels inside the encoder (the paper's ResNet-18 layer1: 64; 32 is cheaper on CPU)."""
-    encoder_shared_blocks: bool = True
-    """Reuse the first residual stage as the second (the original code's ``layer2 = resnet.layer1``)."""
+    feature_dim: int = 32  # F, features per pixel (the paper: 32)
+    encoder_width: int = 32  # channels inside the encoder (the paper's ResNet-18 layer1: 64; 32 is cheaper on CPU)
+    encoder_shared_blocks: bool = True  # the first residual stage reused as the second (the original layer2 = layer1)
     precision: Precision = "auto"
     """The encoder's and matching shortlist's precision: ``auto`` (bfloat16 where the CPU has it natively, else float32:
     emulated bf16 is far slower), ``float32`` or ``bfloat16`` (``recon.model.precision``)."""
@@ -89,8 +86,7 @@ class ModelConfig:
     subsets_train: int = 10
     subsets_test: int = 100
     subset_size_train: int = 80
-    subset_size_test: int = 80
-    """Correspondences per subset (the paper trains with 10 x 80 and tests with 100 x 20)."""
+    subset_size_test: int = 80  # correspondences per subset (the paper trains with 10 x 80 and tests with 100 x 20)
     refit_threshold_train: float = 0.0
     refit_threshold_test: float = 0.1
     """After the randomized optimisation, refit on the correspondences within this many metres of the chosen
@@ -102,6 +98,10 @@ class ModelConfig:
     ransac_hypotheses: int = 500
     """Inference: the pose before the refit by RANSAC (this many samples of 3 correspondences drawn by weight, support
     within ``inlier_threshold``; ``procrustes.ransac_procrustes``) or the paper's ``subsets``; training: subsets."""
+    second_motion_gain: float = 0.05
+    """Inference: RANSAC again over the correspondences the pose leaves out where they and their fit hold a tenth of
+    the weight (a second motion: a person walking through); it wins where the depth agrees on this much more of the
+    view (``recon.check``'s overlap: a walker can hold most matches, not most pixels). 0: off."""
     render_mode: Literal["other", "joint"] = "other"
     """``other``: render each view from the other view's cloud (the paper); ``joint``: both clouds (ablation)."""
     render_radius: float = 2.0  # splat radius, pixels

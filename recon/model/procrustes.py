@@ -141,6 +141,44 @@ def ransac_procrustes(
     return candidates[torch.arange(B, device=x_a.device), support.argmax(1)]
 
 
+SECOND_MOTION_SHARE = 0.1
+"""A second motion counts where the correspondences a pose leaves out hold this share of the weight and their own
+fit explains as much of it (wrong matches scattered over the view seldom agree on one rigid motion)."""
+
+
+def second_motion(
+    x_a: torch.Tensor,
+    x_b: torch.Tensor,
+    w: torch.Tensor,
+    T_a_b: torch.Tensor,
+    threshold: float,
+    hypotheses: int,
+    refit_threshold: float,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor | None:
+    """(4, 4) float64 ``T_a_b`` of a second rigid motion among one pair's correspondences, or None where there is none.
+
+    x_a, x_b: (K, 3) metres; w: (K,) >= 0; T_a_b: (4, 4), the first pose. RANSAC (``ransac_procrustes``) over the
+    correspondences ``T_a_b`` puts beyond ``threshold`` metres, kept where they and the fit's support among them hold
+    ``SECOND_MOTION_SHARE`` of the weight, then refit on every correspondence it explains (``refit_inliers``, as the
+    first pose). Where a person walking through the view holds most of the correspondences, the first pose follows
+    them and this one is the room's; which is right, the correspondences cannot tell (``recon.pairwise.learned``
+    asks the depth).
+    """
+    with torch.no_grad():
+        a, b, w = x_a.double()[None], x_b.double()[None], w.double()[None]
+        rest = w * ((a - transform(T_a_b.double(), b)).norm(dim=-1) >= threshold)
+        enough = SECOND_MOTION_SHARE * float(w.sum())
+        if enough <= 0 or float(rest.sum()) < enough:
+            return None
+        T = ransac_procrustes(a, b, rest, hypotheses, threshold, generator)
+        if float(_support(T[:, None], a, b, rest, threshold)[0, 0]) < enough:
+            return None
+        if refit_threshold > 0:
+            T = refit_inliers(T, a, b, w, refit_threshold)
+    return T[0]
+
+
 def _support(
     candidates: torch.Tensor, x_a: torch.Tensor, x_b: torch.Tensor, w: torch.Tensor, threshold: float
 ) -> torch.Tensor:

@@ -22,13 +22,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from recon.config import ModelConfig
+from recon.check import GeometricCheck
+from recon.config import CheckConfig, ModelConfig
 from recon.errors import CheckpointError
 from recon.io.formats.checkpoint import load_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel, model_from_checkpoint
 from recon.model.augment import roll_pose, roll_views
 from recon.model.inputs import resize_frame, to_batch
-from recon.model.procrustes import transform
+from recon.model.procrustes import second_motion, transform
 from recon.pairwise.base import PairwiseMethodBase, correspondence_information, register_method
 from recon.types import Frame, Intrinsics, PairResult
 
@@ -114,6 +115,7 @@ class LearnedRegistration(PairwiseMethodBase):
         self.encoder = self.model.encoder.fold_batchnorm()
         self.roll_search = True  # False: no roll search at any confidence (``recon.stages.checkpoints.roll_searching``)
         self.config = model.config
+        self.check = GeometricCheck(CheckConfig())  # the depth that judges a second motion (``_second_motion``)
         self.batch_size = max(1, batch_size)
         self.feature_cache = 64
         self._frames: OrderedDict[int, _CachedFrame] = OrderedDict()
@@ -175,10 +177,15 @@ class LearnedRegistration(PairwiseMethodBase):
         B = len(views_a)
         out = self.model.align(feats[:B], depth_a, K_a, feats[B:], depth_b, K_b, stage="test", generator=generator)
         results = [self._result(out, i) for i in range(B)]
-        return [
+        results = [
             self._roll_search(result, feats[i], depth_a[i], K_a[i], views_b[i][1]) if self._unsure(result) else result
             for i, result in enumerate(results)
         ]
+        if self.config.second_motion_gain > 0:
+            results = [
+                self._second_motion(r, a, b) for r, (a, _), (b, _) in zip(results, views_a, views_b, strict=True)
+            ]
+        return results
 
     def _unsure(self, result: PairResult) -> bool:
         """Whether the roll search should try: it is on (``roll_search``, ``model.roll_search_test``) and ``result``
@@ -218,6 +225,29 @@ class LearnedRegistration(PairwiseMethodBase):
             if sure and (not best.success or rolled.confidence > best.confidence):
                 best = rolled
         return best
+
+    def _second_motion(self, first: PairResult, frame_a: Frame, frame_b: Frame) -> PairResult:
+        """``first``, or the pose of a second rigid motion among its correspondences (``procrustes.second_motion``)
+        where the depth agrees with that one on ``model.second_motion_gain`` more of b's view (``recon.check``'s
+        overlap, its default tolerances). A person walking through can hold most of the correspondences (their
+        texture, near the camera) but not most of the depth: under the pose that follows them the room disagrees.
+        Measured in pipelines/pairwise/README.md ("A second motion")."""
+        if not first.success:
+            return first
+        c = self.config
+        pa, pb, w = (torch.from_numpy(x) for x in (first.points_a, first.points_b, first.weights))
+        fit = (c.inlier_threshold, c.ransac_hypotheses, c.refit_threshold_test, torch.Generator().manual_seed(c.seed))
+        T = second_motion(pa, pb, w, torch.from_numpy(first.T_a_b), *fit)
+        if T is None:
+            return first
+        other = T.numpy()
+        gain = (
+            self.check.overlap(frame_a, frame_b, other).overlap
+            - self.check.overlap(frame_a, frame_b, first.T_a_b).overlap
+        )
+        if gain < c.second_motion_gain:
+            return first
+        return self._from_arrays(other, first.points_a, first.points_b, first.weights)
 
     def _features(self, views: list[tuple[Frame, tuple]]) -> torch.Tensor:
         """(N, F, H, W) encoder features of the views' frames, each frame encoded once while it is cached.
@@ -260,13 +290,19 @@ class LearnedRegistration(PairwiseMethodBase):
 
     def _result(self, out: Any, i: int, T_b_rolled: np.ndarray | None = None) -> PairResult:
         """Pair i of ``out``; ``T_b_rolled``: b was rolled (``roll_pose``), composed out of pose and points."""
-        c = self.config
         T = out.T_a_b[i].cpu().numpy().astype(np.float64)
         w = out.corr.weight[i].float().cpu().numpy().astype(np.float64)
         pa = out.points_a[i].float().cpu().numpy().astype(np.float64)
         pb = out.points_b[i].float().cpu().numpy().astype(np.float64)
         if T_b_rolled is not None:
             T, pb = T @ np.linalg.inv(T_b_rolled), pb @ T_b_rolled[:3, :3].T
+        return self._from_arrays(T, pa, pb, w)
+
+    def _from_arrays(self, T: np.ndarray, pa: np.ndarray, pb: np.ndarray, w: np.ndarray) -> PairResult:
+        """The result of pose ``T`` (4, 4) over correspondences ``pa``, ``pb`` (K, 3) metres with weights ``w`` (K,):
+        failed with too few weighted ones or a non-finite pose; confidence: the weight share within
+        ``model.inlier_threshold``."""
+        c = self.config
         keep = w > 0
         if int(keep.sum()) < c.min_correspondences:
             return PairResult.failed(f"too few correspondences ({int(keep.sum())} < {c.min_correspondences})")

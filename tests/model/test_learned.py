@@ -10,7 +10,7 @@ import torch
 
 from recon.config import ModelConfig
 from recon.errors import CheckpointError
-from recon.geometry import rotation_angle_deg
+from recon.geometry import make_pose, rotation_angle_deg, so3_exp
 from recon.io.formats.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
 from recon.model.augment import roll_frame
@@ -18,7 +18,7 @@ from recon.model.procrustes import refit_inliers
 from recon.pairwise import learned
 from recon.pairwise.learned import LearnedRegistration
 from recon.synthetic import SyntheticConfig, render_sequence
-from recon.types import Frame
+from recon.types import Frame, PairResult
 
 SMALL = ModelConfig(image_height=48, image_width=64, min_valid_points=200, roll_search_test=[])
 
@@ -77,6 +77,33 @@ def test_inference_takes_the_ransac_pose_unless_the_papers_subsets_are_asked_for
     assert np.allclose(ransac.weights, subsets.weights)  # the same correspondences
     assert not np.allclose(ransac.T_a_b, subsets.T_a_b, atol=1e-6)
     assert ransac.confidence >= subsets.confidence
+
+
+def test_a_second_motion_wins_where_the_depth_agrees_with_it(frames: list[Frame]) -> None:
+    """A pose that follows a walker holding 60% of the correspondences, the room's 30% left out: the room's motion
+    replaces it, because the rendered room's depth agrees with that one; where the gain asked for is out of reach, or
+    nothing else moves, the first pose stays."""
+    a, b = frames
+    truth = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
+    rng = np.random.default_rng(0)
+    v, u = np.nonzero(b.depth > 0)
+    pick = rng.choice(len(v), 400, replace=False)
+    z = b.depth[v[pick], u[pick]].astype(np.float64)
+    K = b.intrinsics
+    pb = np.stack([(u[pick] - K.cx) * z / K.fx, (v[pick] - K.cy) * z / K.fy, z], axis=1)
+    walker = truth @ make_pose(so3_exp(np.array([0.0, 0.2, 0.0])), np.array([0.3, 0.0, 0.1]))
+    pa = np.concatenate([pb[:240] @ walker[:3, :3].T + walker[:3, 3], pb[240:] @ truth[:3, :3].T + truth[:3, 3]])
+    pa[360:] += rng.normal(0.0, 0.5, (40, 3))  # wrong matches
+    first = PairResult(walker, True, 0.6, np.eye(6), points_a=pa, points_b=pb, weights=np.ones(400))
+
+    def chosen(gain: float, result: PairResult = first) -> np.ndarray:
+        method = LearnedRegistration.from_random_init(0, SMALL, second_motion_gain=gain)
+        return method._second_motion(result, a, b).T_a_b
+
+    assert np.linalg.norm(chosen(0.05)[:3, 3] - truth[:3, 3]) < 0.01
+    np.testing.assert_array_equal(chosen(1.0), walker)
+    still = PairResult(walker, True, 0.9, np.eye(6), points_a=pa[:240], points_b=pb[:240], weights=np.ones(240))
+    np.testing.assert_array_equal(chosen(0.05, still), walker)
 
 
 def test_too_few_valid_points_fails_cleanly(frames: list[Frame]) -> None:

@@ -10,6 +10,7 @@ from recon.model.procrustes import (
     randomized_procrustes,
     ransac_procrustes,
     refit_inliers,
+    second_motion,
     transform,
     weighted_procrustes,
 )
@@ -126,3 +127,23 @@ def test_ransac_keeps_a_finite_pose_with_fewer_than_three_weights() -> None:
     est = ransac_procrustes(x_a.expand(2, -1, -1), x_b.expand(2, -1, -1), w, hypotheses=20, generator=gen)
     assert est.shape == (2, 4, 4)
     assert torch.isfinite(est).all()
+
+
+def test_second_motion_finds_the_room_behind_a_walker_that_holds_most_matches() -> None:
+    """60% of the correspondences move with a walker, 30% with the room, 10% are wrong: RANSAC's pose is the walker's,
+    and the second motion among what it leaves out is the room's. With only scattered wrong matches left, none."""
+    torch.manual_seed(0)
+    walker, room = _pose(11), _pose(12)
+    x_b = torch.randn(400, 3, dtype=torch.float64)
+    x_a = torch.cat(
+        [transform(walker, x_b[:240]), transform(room, x_b[240:360]), torch.randn(40, 3, dtype=torch.float64)]
+    )
+    x_a = x_a + 0.003 * torch.randn_like(x_a)
+    w = torch.rand(400, dtype=torch.float64) + 0.1
+    first = ransac_procrustes(x_a[None], x_b[None], w[None], generator=torch.Generator().manual_seed(0))[0]
+    assert _translation_error(first[None], walker) < 0.01
+    fit = (0.05, 500, 0.1, torch.Generator().manual_seed(0))
+    other = second_motion(x_a, x_b, w, first, *fit)
+    assert other is not None and _translation_error(other[None], room) < 0.01
+    alone = torch.cat([transform(walker, x_b[:360]), torch.randn(40, 3, dtype=torch.float64)])
+    assert second_motion(alone, x_b, w, first, *fit) is None
