@@ -10,7 +10,7 @@ import torch
 
 from recon.config import ModelConfig
 from recon.errors import CheckpointError
-from recon.geometry import make_pose, rotation_angle_deg, so3_exp
+from recon.geometry import backproject, make_pose, rotation_angle_deg, so3_exp
 from recon.io.formats.checkpoint import load_checkpoint, save_checkpoint
 from recon.model import MODEL_VERSION, RegistrationModel
 from recon.model.augment import roll_frame
@@ -86,11 +86,8 @@ def test_a_second_motion_wins_where_the_depth_agrees_with_it(frames: list[Frame]
     a, b = frames
     truth = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
     rng = np.random.default_rng(0)
-    v, u = np.nonzero(b.depth > 0)
-    pick = rng.choice(len(v), 400, replace=False)
-    z = b.depth[v[pick], u[pick]].astype(np.float64)
-    K = b.intrinsics
-    pb = np.stack([(u[pick] - K.cx) * z / K.fx, (v[pick] - K.cy) * z / K.fy, z], axis=1)
+    points, _ = backproject(b.depth, b.intrinsics)
+    pb = points[rng.choice(len(points), 400, replace=False)]
     walker = truth @ make_pose(so3_exp(np.array([0.0, 0.2, 0.0])), np.array([0.3, 0.0, 0.1]))
     pa = np.concatenate([pb[:240] @ walker[:3, :3].T + walker[:3, 3], pb[240:] @ truth[:3, :3].T + truth[:3, 3]])
     pa[360:] += rng.normal(0.0, 0.5, (40, 3))  # wrong matches
