@@ -2,8 +2,10 @@
 
 ``refine_pose`` runs the stages of a refinement method (``point-to-plane``, ``hybrid``, ``icp``, ``colored-icp``,
 joined by ``+``) from an initial ``T_a_b`` and accepts the result when its inlier fraction is high enough and it
-moved the pose within bounds. ICP's downsampled clouds are cached by a ``CloudCache`` the caller holds (a keyframe
-takes part in several edges), never by a module global. Poses follow ``recon.types``.
+moved the pose within bounds; ``surface_fitness`` measures a pose by the share of the scene's surface that agrees
+under it (by area, where the odometry and the geometric check count pixels). ICP's downsampled clouds are cached by
+a ``CloudCache`` the caller holds (a keyframe takes part in several edges), never by a module global. Poses follow
+``recon.types``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,15 @@ from recon.config import RefineConfig, refine_stages
 from recon.geometry import backproject, invert_pose, nearest_indices, rotation_angle_deg, sampled_intrinsics
 from recon.types import Frame
 
-__all__ = ["CloudCache", "Refinement", "pair_depth_max", "refine_pose", "subsample_frame"]
+__all__ = [
+    "CloudCache",
+    "Refinement",
+    "pair_depth_max",
+    "refine_pose",
+    "runs_odometry",
+    "subsample_frame",
+    "surface_fitness",
+]
 
 
 @dataclass
@@ -263,3 +273,23 @@ def refine_pose(
             init, False, fitness, moved_m, moved_deg, "refinement rejected: " + "; ".join(problems), seconds
         )
     return Refinement(T, True, fitness, moved_m, moved_deg, "", seconds)
+
+
+def runs_odometry(method: str) -> bool:
+    """Whether a refinement method (``refine_stages``) has an RGB-D odometry stage (pixel-weighted)."""
+    return any(stage in _ODOMETRY_METHODS for stage in refine_stages(method))
+
+
+def surface_fitness(
+    frame_a: Frame, frame_b: Frame, T_a_b: np.ndarray, config: RefineConfig, clouds: CloudCache
+) -> float:
+    """The share of frame b's surface that agrees with a's under ``T_a_b``: of b's cloud at the finest
+    ``icp.voxels`` size (one point per occupied voxel, so the share is by area, not by pixel), the points within
+    ICP's correspondence distance (``icp.distance`` voxels) of a's cloud; the ICP stage's own fitness."""
+    voxel = float(config.icp.voxels[-1])
+    source, target = clouds.get(frame_b, config, voxel, False), clouds.get(frame_a, config, voxel, False)
+    if len(source.point.positions) == 0 or len(target.point.positions) == 0:
+        return 0.0
+    reg = o3d.t.pipelines.registration
+    result = reg.evaluate_registration(source, target, float(config.icp.distance * voxel), o3d.core.Tensor(T_a_b))
+    return float(result.fitness)

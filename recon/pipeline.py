@@ -168,8 +168,14 @@ class _Run:
 
     def run(self) -> RunResult:
         """The stages in order, then the report."""
-        for name in STAGES:
-            self._stage(name)
+        try:
+            for name in STAGES:
+                self._stage(name)
+        finally:
+            # This object is in a reference cycle (``self.stages`` holds its bound methods), so what it holds lives
+            # until a garbage collection, maybe past the interpreter's exit; the methods' ICP clouds are Open3D
+            # tensors, and Open3D ends a process whose tensors are still allocated with exit status 1.
+            self._base = self._method = None
         return self._report()
 
     # ------------------------------------------------------------------------------------ machinery

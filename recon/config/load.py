@@ -15,7 +15,8 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from recon.config.schema import REFINE_STAGES, Config
+from recon.config.register import REFINE_STAGES
+from recon.config.schema import Config
 from recon.errors import ConfigError
 
 logger = logging.getLogger(__name__)
@@ -213,6 +214,7 @@ def _checks(c: Config) -> Iterator[tuple[str, bool, str]]:
     icp = reg.refine.icp
     yield "register.refine.icp.voxels", len(icp.voxels) > 0 and min(icp.voxels) > 0, "positive sizes, metres"
     yield "register.refine.icp.distance", icp.distance > 0, "> 0"
+    yield "register.refine.surface_margin", 0 <= reg.refine.surface_margin <= 1, "in [0, 1] (a share; 0 = off)"
     yield "register.check.stride", reg.check.stride >= 1, ">= 1"
     yield "register.tracking.every", reg.tracking.every >= 1, ">= 1"
     yield "register.tracking.fuse_every", reg.tracking.fuse_every >= 1, ">= 1"

@@ -11,14 +11,14 @@ edges share one noise model.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from recon.check import GeometricCheck, OverlapResult, positive_definite
 from recon.config import RegisterConfig
-from recon.odometry import CloudCache, refine_pose
+from recon.odometry import CloudCache, Refinement, refine_pose, runs_odometry, surface_fitness
 from recon.pairwise.base import PairwiseMethod, PairwiseMethodBase, correspondence_information, register_many
 from recon.types import Frame, PairResult
 
@@ -52,7 +52,8 @@ class EdgeEstimate:
     under the final pose, in [0, 1]; residual: median depth disagreement, metres (the geometric check's, so a
     caller such as loop verification never checks twice). base_confidence: the base method's. refine_fitness:
     the refinement's inlier fraction (NaN when not run). method: whose pose won (the base or fallback method's
-    name, or ``motion guess``; '' when the pair failed).
+    name, or ``motion guess``; '' when the pair failed). by_surface: the refinement's pose is ICP's, not the
+    odometry's (``RefinedRegistration._by_surface``).
     """
 
     result: PairResult
@@ -64,6 +65,7 @@ class EdgeEstimate:
     refine_fitness: float = float("nan")
     refine_reason: str = ""
     method: str = ""
+    by_surface: bool = False
 
     @property
     def success(self) -> bool:
@@ -74,9 +76,10 @@ class RefinedRegistration(PairwiseMethodBase):
     """A pairwise method wrapped with geometric refinement, a depth-agreement check and calibrated information.
 
     For each pair: the base method's ``T_a_b``; then, with ``config.refine.enabled``, Open3D refinement from it
-    (``refine_pose``), kept when accepted; then the pose must pass the geometric check (``config.check``). The
-    information matrix is ``edge_information`` of the agreeing points with sigma ``config.noise.translation``
-    (refined) or ``config.noise.translation_unrefined``, so every edge, odometry or loop, has the same noise model.
+    (``refine_pose``, with ICP's pose instead where it holds more of the surface: ``_by_surface``), kept when
+    accepted; then the pose must pass the geometric check (``config.check``). The information matrix is
+    ``edge_information`` of the agreeing points with sigma ``config.noise.translation`` (refined) or
+    ``config.noise.translation_unrefined``, so every edge, odometry or loop, has the same noise model.
     The confidence is the odometry inlier fraction where refined, else the base method's.
     """
 
@@ -196,7 +199,16 @@ class RefinedRegistration(PairwiseMethodBase):
         result = PairResult(
             T_a_b=T, success=True, confidence=float(np.clip(confidence, 0.0, 1.0)), information=info, seconds=seconds
         )
-        return EdgeEstimate(result, best.refined, best.from_guess, ov.overlap, ov.residual, **extra, method=best.method)
+        return EdgeEstimate(
+            result,
+            best.refined,
+            best.from_guess,
+            ov.overlap,
+            ov.residual,
+            **extra,
+            method=best.method,
+            by_surface=best.by_surface,
+        )
 
     def _attempt(self, frame_a: Frame, frame_b: Frame, start_pose: np.ndarray | None, from_guess: bool) -> _Attempt:
         """Refine ``start_pose`` (when refinement is on) and run the geometric check on the result."""
@@ -209,7 +221,9 @@ class RefinedRegistration(PairwiseMethodBase):
             refine = cfg.refine
             wide = refine.wide and not from_guess
             bounds = (refine.guess_max_translation, refine.guess_max_rotation_deg) if from_guess else None
-            ref = refine_pose(frame_a, frame_b, T, refine, (np.inf, np.inf) if wide else bounds, self.clouds)
+            limits = (np.inf, np.inf) if wide else bounds
+            ref = refine_pose(frame_a, frame_b, T, refine, limits, self.clouds)
+            ref, out.by_surface = self._by_surface(frame_a, frame_b, T, ref, limits)
             out.fitness, out.refine_reason = ref.fitness, ref.reason
             beyond_cap = ref.moved_m > refine.max_translation or ref.moved_deg > refine.max_rotation_deg
             if ref.accepted and wide and beyond_cap:
@@ -226,6 +240,37 @@ class RefinedRegistration(PairwiseMethodBase):
                 return out  # an unrefined guess is no measurement
         self._judge(out, frame_a, frame_b, T)
         return out
+
+    def _by_surface(
+        self, frame_a: Frame, frame_b: Frame, start: np.ndarray, ref: Refinement, bounds: tuple[float, float] | None
+    ) -> tuple[Refinement, bool]:
+        """(the refinement to keep, whether it is ICP's): after an accepted odometry refinement ``ref``, ICP
+        (``icp``) from the same ``start`` within the same ``bounds``; its pose wins where the share of frame b's
+        surface that agrees under it (``surface_fitness``) gains ``refine.surface_margin`` more than the share of b's
+        depth pixels that agree (the check's overlap) loses.
+
+        The odometry weighs every pixel alike, so a person walking near the camera, a fifth of the pixels but little
+        of the surface, can hold its minimum, and its pose follows them (SUN3D fragment 2 with walkers drawn in: 8-13
+        cm off on pairs 2 frames apart, where ICP is 0.1-1.4 cm off); ICP's voxel clouds weigh the scene by area.
+        Under ICP's pose such a mover's pixels disagree where it moved, a few percent of the view. The pixel term
+        keeps an ICP stuck near a far start (its narrow basin) from winning: its surface share can rise by a few
+        percent there too (depth near the ``depth_max`` cut and noisy far depth favour small moves), but most of the
+        view's pixels lose their agreement (the synthetic room 9 cm from the identity: surface +0.05, pixels
+        -0.06 to -0.10).
+        """
+        refine = self.config.refine
+        if refine.surface_margin <= 0 or not ref.accepted or not runs_odometry(refine.method):
+            return ref, False
+        icp = refine_pose(frame_a, frame_b, start, replace(refine, method="icp"), bounds, self.clouds)
+        ref = replace(ref, seconds=ref.seconds + icp.seconds)
+        if not icp.accepted:
+            return ref, False
+        gain = icp.fitness - surface_fitness(frame_a, frame_b, ref.T_a_b, refine, self.clouds)
+        loss = self.check.overlap(frame_a, frame_b, ref.T_a_b).overlap
+        loss -= self.check.overlap(frame_a, frame_b, icp.T_a_b).overlap
+        if gain - max(loss, 0.0) < refine.surface_margin:
+            return ref, False
+        return replace(icp, seconds=ref.seconds), True
 
     def _judge(self, out: _Attempt, frame_a: Frame, frame_b: Frame, T: np.ndarray) -> bool:
         """Run the geometric check on ``T`` into ``out``; whether it passed."""
@@ -252,6 +297,7 @@ class _Attempt:
     residual: float = float("nan")
     method: str = ""
     confidence: float = 0.0
+    by_surface: bool = False
 
     def rank(self, min_confidence: float) -> int:
         """How good a hypothesis is, method-independently where possible: 3 refined and passing the check, 2 passing
