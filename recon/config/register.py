@@ -98,10 +98,11 @@ class RefineConfig:
     guess_max_rotation_deg: float = 20.0
     """... and this many degrees."""
     surface_margin: float = 0.03
-    """Pairwise poses: after an odometry refinement, ICP (``icp``) from the same start; its pose is taken where the
-    share of frame b's surface agreeing under it (``recon.odometry.surface_fitness``) gains this much more than the
-    share of b's depth pixels agreeing (the check's overlap) loses. A person near the camera fills many pixels but
-    little surface, and the pixel-weighted odometry follows them (``RefinedRegistration._by_surface``). 0 = off."""
+    """Keyframe pairs' method poses (not motion guesses, not loops): after an odometry refinement, ICP (``icp``) from
+    the same start; its pose is taken where the share of frame b's surface agreeing under it
+    (``recon.odometry.surface_fitness``) gains this much more than the share of b's depth pixels agreeing (the
+    check's overlap) loses. A person near the camera fills many pixels but little surface, and the pixel-weighted
+    odometry follows them (``RefinedRegistration._by_surface``). 0 = off."""
     icp: IcpConfig = field(default_factory=IcpConfig)
 
 

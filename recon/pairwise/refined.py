@@ -91,6 +91,7 @@ class RefinedRegistration(PairwiseMethodBase):
         config: RegisterConfig,
         fallback: PairwiseMethod | None = None,
         min_confidence: float = 0.0,
+        by_surface: bool = False,
     ) -> None:
         self.base = base
         self.fallback = fallback
@@ -98,6 +99,11 @@ class RefinedRegistration(PairwiseMethodBase):
         self.min_confidence = min_confidence
         """An unrefined pose whose method's confidence is below this ranks under one that reaches it (the loops
         stage gives ``loops.min_confidence``, the gate its loops face after this)."""
+        self.by_surface = by_surface and config.refine.surface_margin > 0
+        """Methods' poses (not motion guesses) may take ICP's refinement (``_by_surface``): the register stage's
+        keyframe pairs. Not loops: across hundreds of frames the two refinements pivot about the scene (ICP 0.5-1 deg
+        off where the odometry is 2-4, its camera 4-12 cm off where the odometry's is 1-3; RedKitchen at full rate,
+        22 of 101 loop candidates), and the trajectory's error grew."""
         self.config = config
         self.check = GeometricCheck(config.check)
         self.clouds = CloudCache()
@@ -223,7 +229,8 @@ class RefinedRegistration(PairwiseMethodBase):
             bounds = (refine.guess_max_translation, refine.guess_max_rotation_deg) if from_guess else None
             limits = (np.inf, np.inf) if wide else bounds
             ref = refine_pose(frame_a, frame_b, T, refine, limits, self.clouds)
-            ref, out.by_surface = self._by_surface(frame_a, frame_b, T, ref, limits)
+            if self.by_surface and not from_guess:
+                ref, out.by_surface = self._by_surface(frame_a, frame_b, T, ref, limits)
             out.fitness, out.refine_reason = ref.fitness, ref.reason
             beyond_cap = ref.moved_m > refine.max_translation or ref.moved_deg > refine.max_rotation_deg
             if ref.accepted and wide and beyond_cap:
@@ -259,7 +266,7 @@ class RefinedRegistration(PairwiseMethodBase):
         -0.06 to -0.10).
         """
         refine = self.config.refine
-        if refine.surface_margin <= 0 or not ref.accepted or not runs_odometry(refine.method):
+        if not ref.accepted or not runs_odometry(refine.method):
             return ref, False
         icp = refine_pose(frame_a, frame_b, start, replace(refine, method="icp"), bounds, self.clouds)
         ref = replace(ref, seconds=ref.seconds + icp.seconds)

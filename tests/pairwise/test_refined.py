@@ -30,9 +30,12 @@ def frames(shared_data: Path) -> tuple[tuple[Frame, Frame], tuple[Frame, Frame]]
     return (walked[12], walked[14]), (plain[12], plain[14])
 
 
-def _estimate(frame_a: Frame, frame_b: Frame, surface_margin: float = RefineConfig.surface_margin) -> EdgeEstimate:
+def _estimate(
+    frame_a: Frame, frame_b: Frame, surface_margin: float = RefineConfig.surface_margin, by_surface: bool = True
+) -> EdgeEstimate:
     config = RegisterConfig(refine=RefineConfig(surface_margin=surface_margin))
-    return RefinedRegistration(make_method("identity"), config).estimate_many([(frame_a, frame_b)])[0]
+    method = RefinedRegistration(make_method("identity"), config, by_surface=by_surface)
+    return method.estimate_many([(frame_a, frame_b)])[0]
 
 
 def _error_m(frame_a: Frame, frame_b: Frame, estimate: EdgeEstimate) -> float:
@@ -44,9 +47,9 @@ def test_the_surface_holds_the_room_where_a_walker_holds_the_odometry(
     frames: tuple[tuple[Frame, Frame], tuple[Frame, Frame]],
 ) -> None:
     (a, b), _ = frames
-    odometry = _estimate(a, b, surface_margin=0.0)
-    assert odometry.refined and not odometry.by_surface
-    assert _error_m(a, b, odometry) > 0.05  # the walker's motion, not the camera's
+    for odometry in (_estimate(a, b, surface_margin=0.0), _estimate(a, b, by_surface=False)):  # off; loops' use
+        assert odometry.refined and not odometry.by_surface
+        assert _error_m(a, b, odometry) > 0.05  # the walker's motion, not the camera's
     chosen = _estimate(a, b)
     assert chosen.success and chosen.refined and chosen.by_surface
     assert _error_m(a, b, chosen) < 0.02

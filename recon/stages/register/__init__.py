@@ -59,7 +59,7 @@ def register_sequence(
     """
     start = time.perf_counter()
     n = len(timestamps)
-    refined = RefinedRegistration(method, config, fallback)
+    refined = RefinedRegistration(method, config, fallback, by_surface=True)
     selector = KeyframeSelector(frames, n, config)
     track_model = config.tracking.enabled and config.refine.enabled and n >= config.tracking.min_sequence_frames
     builder = GraphBuilder(refined, config, frames, track_model)
