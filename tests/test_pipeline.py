@@ -9,6 +9,7 @@ thread), so runs with refinement are compared with tolerances.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import shutil
 import signal
 import subprocess
@@ -24,6 +25,7 @@ from recon.errors import ConfigError, InputError, ReconError, RunDirError
 from recon.io.formats.json import read_json
 from recon.io.formats.mesh import read_mesh
 from recon.io.formats.trajectory import read_g2o, read_kitti, read_log, read_tum
+from recon.odometry import CloudCache
 from recon.pipeline import STAGES, run_pipeline
 from recon.rundir import RunDir
 from recon.stages import records
@@ -157,6 +159,20 @@ def test_full_run_writes_every_output(medium_seq: Path, tmp_path: Path) -> None:
     assert "data:image/png;base64," in html and "ATE" in html.upper()
     assert read_json(out / "report.json")["train"] == {"skipped": True, "reason": "train.steps=0"}
     assert load_config([out / "config.yaml"]).register.method == "sift-refit"  # the run's config, reloadable
+
+
+def test_a_finished_run_holds_no_refinement_clouds(small_seq: Path, tmp_path: Path) -> None:
+    """The run's objects sit in a reference cycle, so whatever they hold lives until a garbage collection, maybe past
+    the interpreter's exit, where Open3D ends the process with exit status 1 for tensors still allocated (the ICP
+    clouds a refining method caches). With the collector off, none may outlive the run."""
+    gc.collect()
+    gc.disable()
+    try:
+        run_pipeline(small_seq, tmp_path / "run", config(*FAST, "register.refine.method=hybrid+icp"))
+        alive = [o for o in gc.get_objects() if isinstance(o, CloudCache)]
+    finally:
+        gc.enable()
+    assert alive == []
 
 
 def test_rerun_skips_every_stage_and_changes_nothing(small_run: Path, small_seq: Path, tmp_path: Path) -> None:
