@@ -93,6 +93,11 @@ class GeometricCheck:
         cfg = self.config
         return depth_overlap(frame_a, frame_b, T_a_b, cfg.depth_tolerance, cfg.depth_tolerance_rel, cfg.stride)
 
+    def overlap_gain(self, frame_a: Frame, frame_b: Frame, T_a_b: np.ndarray, T_reference: np.ndarray) -> float:
+        """How much more of b's sampled depth agrees under ``T_a_b`` than under ``T_reference`` (a share of the
+        view, negative where less does): how two pose hypotheses of one pair compare by the depth."""
+        return self.overlap(frame_a, frame_b, T_a_b).overlap - self.overlap(frame_a, frame_b, T_reference).overlap
+
     def judge(self, ov: OverlapResult) -> tuple[OverlapResult, str]:
         """(``ov``, why it fails the check or '' when it passes)."""
         cfg = self.config

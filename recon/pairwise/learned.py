@@ -241,11 +241,7 @@ class LearnedRegistration(PairwiseMethodBase):
         if T is None:
             return first
         other = T.numpy()
-        gain = (
-            self.check.overlap(frame_a, frame_b, other).overlap
-            - self.check.overlap(frame_a, frame_b, first.T_a_b).overlap
-        )
-        if gain < c.second_motion_gain:
+        if self.check.overlap_gain(frame_a, frame_b, other, first.T_a_b) < c.second_motion_gain:
             return first
         return self._from_arrays(other, first.points_a, first.points_b, first.weights)
 

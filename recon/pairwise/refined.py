@@ -272,10 +272,9 @@ class RefinedRegistration(PairwiseMethodBase):
         ref = replace(ref, seconds=ref.seconds + icp.seconds)
         if not icp.accepted:
             return ref, False
-        gain = icp.fitness - surface_fitness(frame_a, frame_b, ref.T_a_b, refine, self.clouds)
-        loss = self.check.overlap(frame_a, frame_b, ref.T_a_b).overlap
-        loss -= self.check.overlap(frame_a, frame_b, icp.T_a_b).overlap
-        if gain - max(loss, 0.0) < refine.surface_margin:
+        surface = icp.fitness - surface_fitness(frame_a, frame_b, ref.T_a_b, refine, self.clouds)
+        pixels = self.check.overlap_gain(frame_a, frame_b, icp.T_a_b, ref.T_a_b)
+        if surface + min(pixels, 0.0) < refine.surface_margin:
             return ref, False
         return replace(icp, seconds=ref.seconds), True
 
