@@ -21,10 +21,12 @@ class OverlapResult:
     """Geometric agreement of two depth maps under a relative pose ``T_i_j``.
 
     overlap: fraction of frame j's sampled valid depth pixels that, moved into camera i, project inside
-    frame i's image onto valid depth that agrees within the tolerance. residual: median |z_projected -
-    depth_i| in metres over the pixels that land on valid depth in i (inf when none do). n_points: j's
-    sampled valid pixels; n_in_view: those landing on valid depth in i; n_agree: those agreeing.
-    points_i, points_j: (n_agree, 3) the agreeing pairs, metres, each in its own camera (points_i is frame
+    frame i's image onto valid depth that agrees within the tolerance. area_overlap: the same share weighted by
+    each pixel's footprint on the surface (depth squared: a pixel at depth z sees z^2 / (fx fy) square metres
+    facing it), so a person near the camera counts by the little surface they hide, not by their pixels.
+    residual: median |z_projected - depth_i| in metres over the pixels that land on valid depth in i (inf when
+    none do). n_points: j's sampled valid pixels; n_in_view: those landing on valid depth in i; n_agree: those
+    agreeing. points_i, points_j: (n_agree, 3) the agreeing pairs, metres, each in its own camera (points_i is frame
     i's depth back-projected at the landing pixel).
     """
 
@@ -35,6 +37,7 @@ class OverlapResult:
     n_agree: int
     points_i: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
     points_j: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+    area_overlap: float = 0.0
 
 
 def depth_overlap(
@@ -68,6 +71,7 @@ def depth_overlap(
     K = frame_i.intrinsics
     col_a, row_a, z_a = col[on_depth][agree], row[on_depth][agree], d_i[on_depth][agree]
     points_i = np.stack([(col_a - K.cx) * z_a / K.fx, (row_a - K.cy) * z_a / K.fy, z_a], axis=1)
+    agreeing_j = points_j[inside][on_depth][agree]
     return OverlapResult(
         overlap=float(agree.sum() / n_points),
         residual=float(np.median(diff)),
@@ -75,7 +79,8 @@ def depth_overlap(
         n_in_view=int(on_depth.sum()),
         n_agree=int(agree.sum()),
         points_i=points_i,
-        points_j=points_j[inside][on_depth][agree],
+        points_j=agreeing_j,
+        area_overlap=float(np.square(agreeing_j[:, 2]).sum() / np.square(points_j[:, 2]).sum()),
     )
 
 
@@ -93,10 +98,16 @@ class GeometricCheck:
         cfg = self.config
         return depth_overlap(frame_a, frame_b, T_a_b, cfg.depth_tolerance, cfg.depth_tolerance_rel, cfg.stride)
 
-    def overlap_gain(self, frame_a: Frame, frame_b: Frame, T_a_b: np.ndarray, T_reference: np.ndarray) -> float:
+    def overlap_gain(
+        self, frame_a: Frame, frame_b: Frame, T_a_b: np.ndarray, T_reference: np.ndarray, by_area: bool = False
+    ) -> float:
         """How much more of b's sampled depth agrees under ``T_a_b`` than under ``T_reference`` (a share of the
-        view, negative where less does): how two pose hypotheses of one pair compare by the depth."""
-        return self.overlap(frame_a, frame_b, T_a_b).overlap - self.overlap(frame_a, frame_b, T_reference).overlap
+        view, negative where less does; ``by_area``: of its surface, ``OverlapResult.area_overlap``): how two pose
+        hypotheses of one pair compare by the depth."""
+        ours, reference = self.overlap(frame_a, frame_b, T_a_b), self.overlap(frame_a, frame_b, T_reference)
+        if by_area:
+            return ours.area_overlap - reference.area_overlap
+        return ours.overlap - reference.overlap
 
     def judge(self, ov: OverlapResult) -> tuple[OverlapResult, str]:
         """(``ov``, why it fails the check or '' when it passes)."""

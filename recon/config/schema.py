@@ -98,7 +98,8 @@ class ModelConfig:
     second_motion_gain: float = 0.05
     """Inference: RANSAC again over the correspondences the pose leaves out where they and their fit hold a tenth of
     the weight (a second motion: a person walking through); it wins where the depth agrees on this much more of the
-    view (``recon.check``'s overlap: a walker can hold most matches, not most pixels). 0: off."""
+    surface b sees (``recon.check``'s ``area_overlap``: a walker near the camera can hold most matches and a quarter of
+    the pixels, but little of the surface). 0: off."""
     render_mode: Literal["other", "joint"] = "other"
     """``other``: render each view from the other view's cloud (the paper); ``joint``: both clouds (ablation)."""
     render_radius: float = 2.0  # splat radius, pixels

@@ -228,10 +228,14 @@ class LearnedRegistration(PairwiseMethodBase):
 
     def _second_motion(self, first: PairResult, frame_a: Frame, frame_b: Frame) -> PairResult:
         """``first``, or the pose of a second rigid motion among its correspondences (``procrustes.second_motion``)
-        where the depth agrees with that one on ``model.second_motion_gain`` more of b's view (``recon.check``'s
-        overlap, its default tolerances). A person walking through can hold most of the correspondences (their
-        texture, near the camera) but not most of the depth: under the pose that follows them the room disagrees.
-        Measured in pipelines/pairwise/README.md ("A second motion")."""
+        where the depth agrees with that one on ``model.second_motion_gain`` more of the surface b sees
+        (``recon.check``'s ``area_overlap``, its default tolerances). A person walking through can hold most of the
+        correspondences (their texture, near the camera) but not most of the surface: under the pose that follows
+        them the room disagrees. By pixels, a walker 1-2 m away holds a quarter of the view, and where the camera
+        slides along a table under that pose, more pixels agreed with it than with the room's (RedKitchen's walker
+        copy, 18 cm off against 1-2); a pixel's footprint grows with the square of its depth, so by area the room's
+        pose holds 0.1-0.2 more of b's surface there. Measured in pipelines/pairwise/README.md ("A second motion",
+        "by the surface")."""
         if not first.success:
             return first
         c = self.config
@@ -241,7 +245,7 @@ class LearnedRegistration(PairwiseMethodBase):
         if T is None:
             return first
         other = T.numpy()
-        if self.check.overlap_gain(frame_a, frame_b, other, first.T_a_b) < c.second_motion_gain:
+        if self.check.overlap_gain(frame_a, frame_b, other, first.T_a_b, by_area=True) < c.second_motion_gain:
             return first
         return self._from_arrays(other, first.points_a, first.points_b, first.weights)
 

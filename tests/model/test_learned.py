@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from recon.config import ModelConfig
+import recon
+from recon.check import GeometricCheck
+from recon.config import CheckConfig, InputConfig, ModelConfig
 from recon.errors import CheckpointError
 from recon.geometry import backproject, make_pose, rotation_angle_deg, so3_exp
 from recon.io.formats.checkpoint import load_checkpoint, save_checkpoint
@@ -17,7 +19,8 @@ from recon.model.augment import roll_frame
 from recon.model.procrustes import refit_inliers
 from recon.pairwise import learned
 from recon.pairwise.learned import LearnedRegistration
-from recon.synthetic import SyntheticConfig, render_sequence
+from recon.stages.prepare import apply_color_registration
+from recon.synthetic import SyntheticConfig, render_sequence, walkers_sequence
 from recon.types import Frame, PairResult
 
 SMALL = ModelConfig(image_height=48, image_width=64, min_valid_points=200, roll_search_test=[])
@@ -101,6 +104,25 @@ def test_a_second_motion_wins_where_the_depth_agrees_with_it(frames: list[Frame]
     np.testing.assert_array_equal(chosen(1.0), walker)
     still = PairResult(walker, True, 0.9, np.eye(6), points_a=pa[:240], points_b=pb[:240], weights=np.ones(240))
     np.testing.assert_array_equal(chosen(0.05, still), walker)
+
+
+def test_the_second_motion_is_judged_by_the_surface_not_the_pixels(shared_data: Path) -> None:
+    """Real frames 370 and 375 of RedKitchen with the robustness benchmark's walkers drawn in: a crate-carrying
+    walker 1-2 m away covers a quarter of the view and moves 18 cm, the camera 3 cm. RANSAC's pose follows the walker
+    (most of the matches are on their texture) and, sliding along the table, more of b's depth pixels agree with it
+    than with the room's pose; by the surface the pixels see, the room's pose holds more, and it is the one taken."""
+    kitchen, _ = apply_color_registration(recon.open_sequence(shared_data / "7scenes-redkitchen"), InputConfig())
+    walked = walkers_sequence(kitchen, count=7, seed=0)
+    a, b = walked[370], walked[375]
+    truth = np.linalg.inv(a.T_world_cam) @ b.T_world_cam
+    first = LearnedRegistration(second_motion_gain=0.0).register(a, b)
+    chosen = LearnedRegistration().register(a, b)
+    assert first.success and chosen.success
+    assert np.linalg.norm(first.T_a_b[:3, 3] - truth[:3, 3]) > 0.1
+    assert np.linalg.norm(chosen.T_a_b[:3, 3] - truth[:3, 3]) < 0.03
+    check = GeometricCheck(CheckConfig())
+    assert check.overlap_gain(a, b, chosen.T_a_b, first.T_a_b) < 0.0
+    assert check.overlap_gain(a, b, chosen.T_a_b, first.T_a_b, by_area=True) > 0.05
 
 
 def test_too_few_valid_points_fails_cleanly(frames: list[Frame]) -> None:
