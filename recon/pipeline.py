@@ -4,7 +4,7 @@
 
 The input is prepared first (``recon.stages.prepare``); then the stages, in order (``STAGES``):
 
-1. ``train``     ``recon.train.adapt.adapt_model``: fine-tune the model on this sequence (skipped at ``train.steps=0``)
+1. ``train``     ``recon.train.adapt.adapt_model``: fine-tune the model on the sequence (unless ``train_skip_reason``)
 2. ``register``  ``recon.stages.register.register_sequence``: keyframes, refined pairwise edges, bridges, segments
 3. ``loops``     ``recon.stages.loops.detect_loops``: loop candidates verified by registration + depth check
 4. ``optimize``  ``recon.stages.optimize.optimize_segments``: GTSAM pose graph per segment, every frame's pose

@@ -378,8 +378,9 @@ def test_lost_tracking_splits_into_segments_and_reconstructs_the_largest(tmp_pat
 
 def test_train_stage_adapts_and_reports_before_and_after(small_seq: Path, tmp_path: Path) -> None:
     overrides = [
-        "register.method=sift-refit",
         "register.checkpoint=random-init",
+        "register.keyframes.every=10",
+        "loops.enabled=false",
         "train.steps=2",
         "train.batch_size=1",
         "train.frame_gap=5",

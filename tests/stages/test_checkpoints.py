@@ -6,7 +6,7 @@ from recon.config import load_config
 from recon.model.augment import roll_frame
 from recon.pairwise import make_method
 from recon.pairwise.learned import LearnedRegistration
-from recon.stages.checkpoints import make_fallback_method, roll_searching
+from recon.stages.checkpoints import make_fallback_method, roll_searching, train_skip_reason
 from recon.synthetic import SyntheticConfig, render_sequence
 
 
@@ -17,6 +17,15 @@ def test_the_fallback_method_is_built_unless_off_or_the_same_as_the_first() -> N
     assert make_fallback_method(load_config(overrides=["register.method=sift-refit"])) is None
     learned = make_fallback_method(load_config(overrides=["register.method=sift", "register.fallback_method=learned"]))
     assert learned is not None and learned.name == "learned"
+
+
+def test_only_the_learned_method_trains() -> None:
+    """The adapted weights serve ``register.method=learned`` alone, so no other method pays for training them."""
+    assert train_skip_reason(load_config(), 100) is None
+    assert "does not use the trained model" in train_skip_reason(
+        load_config(overrides=["register.method=sift-refit"]), 100
+    )
+    assert "too short" in train_skip_reason(load_config(), 20)
 
 
 def test_the_roll_search_is_switched_off_inside_and_back_on_after() -> None:
