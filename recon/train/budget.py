@@ -78,10 +78,19 @@ def seconds_per_step(
     statistics). Timed on one decoded pair copied, a step read half of the loop's (0.23 against 0.48 s a step on
     the kitchen), and a budget that looked big enough stopped after a few steps.
 
-    Where the step up to its losses alone takes longer than ``limit`` seconds, that time (less than the step's)
-    without the backward pass: a caller asking whether a step fits ``limit`` has its answer.
+    Where a lower bound of the step already exceeds ``limit`` seconds, that bound: the encoder alone on the step's
+    ``2 x batch_size`` images (random ones, no gradient: no frame decoded), then the step up to its losses without
+    the backward pass. A caller asking whether a step fits ``limit`` has its answer; on a short sequence, whose
+    budget buys steps of a few ms, the encoder's 60-80 ms answer it here (the step up to its losses took 0.3-0.5 s).
     """
     probe = copy.deepcopy(model).train()
+    if math.isfinite(limit):
+        images = torch.rand(2 * max(tcfg.batch_size, 1), 3, mcfg.image_height, mcfg.image_width)
+        start = time.perf_counter()
+        with torch.no_grad():
+            probe.encoder(images)
+        if (encoder := time.perf_counter() - start) > limit:
+            return encoder
     i, j = pair
     last = len(inputs.sequences[0]) - 1
     triples = [(0, min(i + k, last), min(j + k, last)) for k in range(max(tcfg.batch_size, 1))]

@@ -53,6 +53,18 @@ def test_timing_a_step_decodes_a_batch_of_pairs_and_leaves_the_weights_and_gradi
     assert all(p.grad is None for p in model.parameters())
 
 
+def test_a_step_limit_below_the_encoders_time_is_answered_without_decoding_a_frame() -> None:
+    """Whether a step fits a few ms is known from the encoder alone (a short sequence's budget): no frame is
+    decoded for it, and the time given is at least the encoder's on the step's four images."""
+    sequence = _room(n_frames=8)
+    model = RegistrationModel(SMALL)
+    inputs = ModelInputs([sequence], 48, 64)
+    seconds = seconds_per_step(model, inputs, (0, 4), SMALL, TrainConfig(batch_size=2), limit=1e-9)
+    assert seconds > 1e-9 and not inputs.cache
+    roomy = seconds_per_step(model, inputs, (0, 4), SMALL, TrainConfig(batch_size=2), limit=60.0)
+    assert roomy > 0 and len(inputs.cache) == 4  # the whole step timed, its pairs decoded
+
+
 def test_a_budget_too_small_for_any_step_is_not_spent_on_timing_one(tmp_path: Path) -> None:
     """A budget left at nothing once the frames are timed trains nothing and times no step (its reason gives no
     step time); one that leaves room for the probe says how long a step took."""
