@@ -85,7 +85,8 @@ def seconds_per_step(
     """
     probe = copy.deepcopy(model).train()
     if math.isfinite(limit):
-        images = torch.rand(2 * max(tcfg.batch_size, 1), 3, mcfg.image_height, mcfg.image_width)
+        device = next(probe.parameters()).device
+        images = torch.rand(2 * max(tcfg.batch_size, 1), 3, mcfg.image_height, mcfg.image_width, device=device)
         start = time.perf_counter()
         with torch.no_grad():
             probe.encoder(images)
