@@ -88,7 +88,7 @@ class TsdfVolume:
         if depth_image is None:
             return False  # Open3D raises on a frame that touches no block
         K, extrinsic = _open3d_intrinsic(intrinsics), _extrinsic(T_world_cam)
-        blocks = self.grid.compute_unique_block_coordinates(depth_image, K, extrinsic, 1.0, self.depth_max, self.trunc)
+        blocks = self._touched(depth_image, K, extrinsic)
         if self.color:
             color01 = np.ascontiguousarray(color, dtype=np.float32) * np.float32(1.0 / 255.0)
             color_image = o3d.t.geometry.Image(o3c.Tensor.from_numpy(color01).to(self.device))
@@ -97,6 +97,17 @@ class TsdfVolume:
             self.grid.integrate(blocks, depth_image, K, extrinsic, 1.0, self.depth_max, self.trunc)
         self.frames_integrated += 1
         return True
+
+    def blocks_touched(self, depth: np.ndarray, T_world_cam: np.ndarray, intrinsics: Intrinsics) -> int:
+        """Voxel blocks that integrating depth (H, W) float32 metres at ``T_world_cam`` would touch (none is
+        allocated): what a volume for that frame alone needs of ``block_count``."""
+        depth_image = self._depth_image(depth)
+        if depth_image is None:
+            return 0
+        return int(self._touched(depth_image, _open3d_intrinsic(intrinsics), _extrinsic(T_world_cam)).shape[0])
+
+    def _touched(self, depth_image: o3d.t.geometry.Image, K: o3c.Tensor, extrinsic: o3c.Tensor) -> o3c.Tensor:
+        return self.grid.compute_unique_block_coordinates(depth_image, K, extrinsic, 1.0, self.depth_max, self.trunc)
 
     def ray_cast(
         self, T_world_cam: np.ndarray, intrinsics: Intrinsics, frustum_depth: np.ndarray, weight_threshold: float

@@ -105,3 +105,13 @@ def test_a_view_not_in_whole_tiles_of_8_pixels_is_cast() -> None:
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60, check=True)
     _, h, w, seen = next(line for line in done.stdout.splitlines() if line.startswith("cast ")).split()
     assert (int(h), int(w)) == (180, 240) and float(seen) > 0.9
+
+
+def test_the_blocks_a_frame_touches_are_counted_without_allocating_them(sequence: SyntheticSequence) -> None:
+    counter, fresh = TsdfVolume(0.01, 4.0, 0.1, 5.0, block_count=1), TsdfVolume(0.01, 4.0, 0.1, 5.0, block_count=1)
+    k = HELD_OUT
+    touched = counter.blocks_touched(sequence.depths[k], sequence.poses[k], sequence.intrinsics)
+    assert touched > 100 and counter.blocks == 0
+    fresh.integrate(sequence.colors[k], sequence.depths[k], sequence.poses[k], sequence.intrinsics)
+    assert fresh.blocks == touched
+    assert counter.blocks_touched(np.zeros_like(sequence.depths[k]), sequence.poses[k], sequence.intrinsics) == 0

@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from functools import partial
 
 import numpy as np
 import torch
@@ -27,7 +28,7 @@ from recon.model import RegistrationModel
 from recon.model.losses import render_losses
 from recon.train.loop import ModelInputs, augment
 from recon.tsdf import TsdfVolume
-from recon.types import Sequence
+from recon.types import Frame, Sequence
 
 __all__ = ["candidate_gaps", "frame_floor_seconds", "seconds_per_step"]
 
@@ -40,27 +41,35 @@ def frame_floor_seconds(sequence: Sequence, fuse: FuseConfig, probes: int = _PRO
     """Median seconds to decode one frame of ``sequence`` and integrate it into a TSDF at ``fuse``'s settings.
 
     The frames are integrated at the identity into a scratch volume (the cost of integration depends on the
-    voxels a frame touches, not on where it lands). 0.0 when no probe frame can be decoded.
+    voxels a frame touches, not on where it lands) of just the blocks they touch: a volume of ``fuse.block_count``
+    blocks (200 MB at the defaults) took 0.1 s to allocate alone on the machine and 1-2.5 s beside a benchmark, for
+    the 2,000-6,000 blocks three frames touch. 0.0 when no probe frame can be decoded.
     """
     picks = np.unique(np.linspace(0, len(sequence) - 1, max(probes, 1)).round().astype(int))
-    volume = TsdfVolume(
+    decoded: list[tuple[Frame, float]] = []
+    for i in picks:
+        start = time.perf_counter()
+        try:
+            decoded.append((sequence[int(i)], time.perf_counter() - start))
+        except InputError:
+            continue  # reported by the stages that read it
+    scratch = partial(
+        TsdfVolume,
         fuse.voxel_size,
         fuse.trunc_voxel_multiplier,
         fuse.depth_min,
         fuse.depth_max,
         fuse.block_resolution,
-        fuse.block_count,
-        fuse.device,
+        device=fuse.device,
     )
+    counter = scratch(block_count=1)
+    blocks = sum(counter.blocks_touched(f.depth, np.eye(4), f.intrinsics) for f, _ in decoded)
+    volume = scratch(block_count=max(blocks, 1))
     seconds = []
-    for i in picks:
+    for frame, decode_seconds in decoded:
         start = time.perf_counter()
-        try:
-            frame = sequence[int(i)]
-        except InputError:
-            continue  # reported by the stages that read it
         volume.integrate(frame.color, frame.depth, np.eye(4), frame.intrinsics)
-        seconds.append(time.perf_counter() - start)
+        seconds.append(decode_seconds + time.perf_counter() - start)
     return float(np.median(seconds)) if seconds else 0.0
 
 
