@@ -38,7 +38,7 @@ def train_skip_reason(config: Config, n_frames: int) -> str | None:
     """Why the train stage does not run on a sequence of ``n_frames``, or None. A sequence too short for one
     training pair is still reconstructed, with the model as shipped. Only ``register.method=learned`` uses the
     adapted weights (a ``learned`` fallback loads the file weights: ``make_fallback_method``), so another method
-    trains nothing: its budget's probes alone took 0.6-3 s of a short run."""
+    does not pay for training them."""
     if config.train.steps <= 0:
         return "train.steps=0"
     if n_frames <= config.train.frame_gap:

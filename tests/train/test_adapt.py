@@ -54,8 +54,8 @@ def test_timing_a_step_decodes_a_batch_of_pairs_and_leaves_the_weights_and_gradi
 
 
 def test_a_step_limit_below_the_encoders_time_is_answered_without_decoding_a_frame() -> None:
-    """Whether a step fits a few ms is known from the encoder alone (a short sequence's budget): no frame is
-    decoded for it, and the time given is at least the encoder's on the step's four images."""
+    """Whether a step fits a few ms (a short sequence's budget) is known from the encoder alone: no frame is
+    decoded for it; with room for a step, the whole step is timed."""
     sequence = _room(n_frames=8)
     model = RegistrationModel(SMALL)
     inputs = ModelInputs([sequence], 48, 64)
