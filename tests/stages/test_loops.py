@@ -324,7 +324,7 @@ def test_verify_refines_the_estimate_first(loop: SyntheticSequence, sequence: Se
     dt, dr = pose_error(guessed.T_i_j, truth)
     assert dt < 0.005 and dr < 0.3, (dt, dr)
     assert guessed.estimate_translation > 0.02  # it corrects the drifted estimate
-    assert guessed.method == "motion guess" and Failing.asked == 0
+    assert guessed.method == "motion guess" and guessed.refined and Failing.asked == 0
     far = drifted.copy()
     far[1, :3, 3] += [0.5, 0.0, 0.0]  # beyond register.refine.guess_max_translation
     (lost,) = verify_candidates(sequence, [(0, 133)], method, far, LoopConfig(), keyframe_ids=ids)

@@ -74,6 +74,8 @@ class _Verdict:
     """Why the pose fails the check ('' when it passes, or when the method checked it)."""
     method: str = ""
     """Whose pose it is (``RefinedRegistration``'s ``EdgeEstimate.method``; '' for another method)."""
+    refined: bool = False
+    """The refinement was accepted (``EdgeEstimate.refined``; False for a method that does not refine)."""
 
 
 def verify_candidates(
@@ -162,7 +164,11 @@ def _register_batch(
     if rest:
         for k, e in zip(rest, estimate_many([pairs[k] for k in rest], retry), strict=True):
             estimates[k] = e
-    return [_Verdict(e.result, None, e.overlap, e.residual, method=e.method) for e in estimates if e is not None]
+    return [
+        _Verdict(e.result, None, e.overlap, e.residual, method=e.method, refined=e.refined)
+        for e in estimates
+        if e is not None
+    ]
 
 
 def _loop_edge(
@@ -198,6 +204,7 @@ def _loop_edge(
         confidence=float(result.confidence),
         overlap=verdict.overlap_fraction,
         residual=verdict.residual,
+        refined=verdict.refined,
         method=verdict.method,
         accepted=not failed,
         reason="; ".join(failed),
