@@ -107,6 +107,7 @@ class TsdfVolume:
         return int(self._touched(depth_image, _open3d_intrinsic(intrinsics), _extrinsic(T_world_cam)).shape[0])
 
     def _touched(self, depth_image: o3d.t.geometry.Image, K: o3c.Tensor, extrinsic: o3c.Tensor) -> o3c.Tensor:
+        """(M, 3) coordinates of the blocks within the truncation band of ``depth_image``'s points."""
         return self.grid.compute_unique_block_coordinates(depth_image, K, extrinsic, 1.0, self.depth_max, self.trunc)
 
     def ray_cast(
@@ -127,9 +128,7 @@ class TsdfVolume:
         fh, fw = frustum_depth.shape
         K_frustum = o3c.Tensor(intrinsics.scaled(fw, fh).K, o3c.float64)
         extrinsic = _extrinsic(T_world_cam)
-        blocks = self.grid.compute_unique_block_coordinates(
-            depth_image, K_frustum, extrinsic, 1.0, self.depth_max, self.trunc
-        )
+        blocks = self._touched(depth_image, K_frustum, extrinsic)
         K = o3c.Tensor(intrinsics.K, o3c.float64)
         depth, color = self._cast(blocks, K, extrinsic, w, h, weight_threshold)
         expected = 0.9 * np.count_nonzero(depth_image.as_tensor().numpy()) * (w * h) / (fw * fh)
